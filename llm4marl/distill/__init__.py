@@ -1,0 +1,1 @@
+"""Stage three: MAPPO distilled from the LLM teacher (issue 4; not yet written)."""

@@ -1,0 +1,187 @@
+"""The scripted chooser ("oracle"): the right option for every agent, read off the full state.
+
+It knows what no agent knows (where every key is, which door is locked, who is nearest), assigns
+the work so that agents do not get in each other's way (one opener per door: two agents toggling
+one door in the same step open and re-close it), and is limited to what each agent can act on: an
+option whose object the agent has never seen becomes ``explore``, and an option not admissible for
+the agent becomes ``explore`` too. Rolled out with the skills it solves every registered world
+(tests and ``benchmarks/oracle.py``): the ceiling any teacher can reach.
+
+A chooser is ``choose(world, seen, carrying) -> list[str]``, keyed by the env spec's ``family``.
+Add yours with :func:`register_chooser`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from multigrid.base import MultiGridEnv
+from multigrid.core.constants import Color
+
+from llm4marl.envs.memory import BALL, BOX, DOOR, KEY
+from llm4marl.pipeline.options import CLOSED, EXPLORE, LOCKED, OPEN, WAIT
+from llm4marl.pipeline.text import object_name
+
+Seen = frozenset[tuple[int, int]]  # (type, colour) of the objects an agent remembers
+Held = tuple[int, int] | None
+Chooser = Callable[[MultiGridEnv, Sequence[Seen], Sequence[Held]], list[str]]
+
+RED, BLUE = Color.red.to_index(), Color.blue.to_index()
+
+
+def _positions(world: MultiGridEnv) -> np.ndarray:
+    return np.asarray(world.agent_states.pos)
+
+
+def _objects(world: MultiGridEnv, kind: int) -> dict[int, tuple[int, int, int]]:
+    """colour -> (x, y, state) of the objects of one kind lying on the grid."""
+    state = world.grid.state
+    xs, ys = np.nonzero(state[..., 0] == kind)
+    return {int(state[x, y, 1]): (int(x), int(y), int(state[x, y, 2])) for x, y in zip(xs, ys, strict=True)}
+
+
+def _dist(pos: np.ndarray, a: int, cell: tuple[int, ...]) -> int:
+    return abs(int(pos[a, 0]) - cell[0]) + abs(int(pos[a, 1]) - cell[1])
+
+
+def _seen_or_explore(option: str, target: tuple[int, int], seen: Seen) -> str:
+    return option if target in seen else EXPLORE
+
+
+def _assign(tasks: list[tuple[str, tuple[int, int], tuple[int, ...]]], free: list[int],
+            pos: np.ndarray, seen: Sequence[Seen], out: list[str]) -> None:
+    """Give each task (option, target, cell), in order, to the nearest free agent that has seen its
+    object (or, if none has, to the nearest free agent, who will explore)."""
+    for option, target, cell in tasks:
+        if not free:
+            return
+        a = min(free, key=lambda i: (target not in seen[i], _dist(pos, i, cell), i))
+        free.remove(a)
+        out[a] = _seen_or_explore(option, target, seen[a])
+
+
+def choose_doorkey(world: MultiGridEnv, seen: Sequence[Seen], carrying: Sequence[Held]) -> list[str]:
+    colour = world.door.color.to_index()
+    key, door = (KEY, colour), (DOOR, colour)
+    out = [WAIT] * world.num_agents
+    free = []
+    for a, held in enumerate(carrying):
+        if held == key:
+            out[a] = _seen_or_explore(f"open {object_name(*door)}", door, seen[a])
+        elif held is not None:
+            out[a] = f"drop {object_name(*held)}"
+        else:
+            free.append(a)
+    keys = _objects(world, KEY)
+    if colour in keys:
+        _assign([(f"pick up {object_name(*key)}", key, keys[colour])], free, _positions(world), seen, out)
+    return out
+
+
+def choose_redbluedoors(world: MultiGridEnv, seen: Sequence[Seen], carrying: Sequence[Held]) -> list[str]:
+    pos = _positions(world)
+    red, blue = (DOOR, RED), (DOOR, BLUE)
+    first, then = (red, blue) if not world.red_door.is_open else (blue, None)
+    door_obj = world.red_door if first == red else world.blue_door
+    out = [EXPLORE] * world.num_agents
+    openers = [a for a in range(world.num_agents) if first in seen[a]]
+    if openers:
+        opener = min(openers, key=lambda a: (_dist(pos, a, door_obj.cur_pos), a))
+        for a in range(world.num_agents):
+            if a == opener:
+                out[a] = f"open {object_name(*first)}"
+            elif then is None:
+                out[a] = WAIT
+            else:
+                out[a] = _seen_or_explore(f"go to {object_name(*then)}", then, seen[a])
+    return out
+
+
+def choose_lockedhallway(world: MultiGridEnv, seen: Sequence[Seen], carrying: Sequence[Held]) -> list[str]:
+    pos = _positions(world)
+    doors = _objects(world, DOOR)  # colour -> (x, y, state); one door per colour
+    locked = {c for c, (_, _, s) in doors.items() if s == LOCKED}
+    room_door = {id(room): Color(colour).to_index() for colour, room in world.rooms.items()}
+    out = [WAIT] * world.num_agents
+    claimed: set[int] = set()
+    free = []
+    for a, held in enumerate(carrying):
+        if held is None:
+            free.append(a)
+        elif held[0] == KEY and held[1] in locked:
+            claimed.add(held[1])
+            out[a] = _seen_or_explore(f"open {object_name(DOOR, held[1])}", (DOOR, held[1]), seen[a])
+        else:
+            out[a] = f"drop {object_name(*held)}"
+    tasks = []
+    for colour, (x, y, _) in _objects(world, KEY).items():
+        if colour not in locked or colour in claimed:
+            continue
+        behind = room_door.get(id(world.room_from_pos(x, y)))  # None: the key lies in the hallway
+        if behind is None or doors[behind][2] == OPEN:  # hallway or an open room
+            tasks.append((f"pick up {object_name(KEY, colour)}", (KEY, colour), (x, y)))
+        elif behind not in locked:  # an unlocked room someone closed again
+            tasks.append((f"open {object_name(DOOR, behind)}", (DOOR, behind), doors[behind][:2]))
+    # agents that know where the object is first, then nearest (agent, task) pairs
+    while free and tasks:
+        a, t = min(((a, t) for a in free for t in tasks),
+                   key=lambda p: (p[1][1] not in seen[p[0]], _dist(pos, p[0], p[1][2]), p))
+        free.remove(a)
+        tasks.remove(t)
+        out[a] = _seen_or_explore(t[0], t[1], seen[a])
+    return out
+
+
+def choose_blockedunlockpickup(world: MultiGridEnv, seen: Sequence[Seen], carrying: Sequence[Held]) -> list[str]:
+    pos = _positions(world)
+    out = [WAIT] * world.num_agents
+    if any(h is not None and h[0] == BOX for h in carrying):
+        return out
+    (dcolour, (dx, dy, dstate)), = _objects(world, DOOR).items()
+    door = (DOOR, dcolour)
+    balls = _objects(world, BALL)
+    blocking = next((c for c, (x, y, _) in balls.items() if (x, y) == (dx - 1, dy)), None)
+    free = []
+    for a, held in enumerate(carrying):
+        if held is None:
+            free.append(a)
+        elif held == (KEY, dcolour) and dstate == LOCKED:
+            out[a] = WAIT if blocking is not None else _seen_or_explore(
+                f"open {object_name(*door)}", door, seen[a])
+        else:
+            out[a] = f"drop {object_name(*held)}"
+    tasks = []
+    if blocking is not None:
+        tasks.append((f"pick up {object_name(BALL, blocking)}", (BALL, blocking), (dx - 1, dy)))
+    keys = _objects(world, KEY)
+    if dstate == LOCKED and dcolour in keys:
+        tasks.append((f"pick up {object_name(KEY, dcolour)}", (KEY, dcolour), keys[dcolour]))
+    if dstate == CLOSED:  # unlocked but closed again
+        tasks.append((f"open {object_name(*door)}", door, (dx, dy)))
+    if dstate == OPEN:
+        box = world.obj.color.to_index()
+        boxes = _objects(world, BOX)
+        if box in boxes:
+            tasks.append((f"pick up {object_name(BOX, box)}", (BOX, box), boxes[box]))
+    _assign(tasks, free, pos, seen, out)
+    return out
+
+
+_CHOOSERS: dict[str, Chooser] = {
+    "doorkey": choose_doorkey,
+    "redbluedoors": choose_redbluedoors,
+    "lockedhallway": choose_lockedhallway,
+    "blockedunlockpickup": choose_blockedunlockpickup,
+}
+
+
+def register_chooser(family: str, chooser: Chooser) -> None:
+    _CHOOSERS[family] = chooser
+
+
+def chooser_for(family: str) -> Chooser:
+    try:
+        return _CHOOSERS[family]
+    except KeyError:
+        raise KeyError(f"no scripted chooser for env family {family!r}; known: {sorted(_CHOOSERS)}") from None

@@ -1,0 +1,121 @@
+"""What every agent knows at a step: its memory, its text c(s), the joint context id, its admissible
+options and the scripted chooser's option. One :class:`SituationTracker` follows one env.
+
+Everything derived is cached on what it depends on (the remembered objects change a few times an
+episode, not every step), so following an env costs a small fraction of stepping it
+(``benchmarks/collect.py`` measures it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from multigrid.core.agent import AgentState
+
+from llm4marl.envs.adapter import GridParallelEnv
+from llm4marl.envs.memory import EMPTY, UNSEEN, AgentMemory, seen_objects
+from llm4marl.envs.registry import resolve
+from llm4marl.pipeline import text as textmod
+from llm4marl.pipeline.options import admissible, parse
+from llm4marl.pipeline.oracle import chooser_for
+from llm4marl.pipeline.skills import skill_action
+
+_CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
+
+
+class SituationTracker:
+    """Follows one :class:`GridParallelEnv`: call :meth:`reset` after ``env.reset`` and
+    :meth:`update` after every ``env.step`` with the observations it returned.
+
+    After each call: ``texts[a]``, ``context_id``, ``options[a]`` (admissible option strings),
+    ``oracle[a]`` (the chooser's option, one of ``options[a]``), ``carrying[a]`` ((type, colour) or
+    None) for every agent index ``a``.
+    """
+
+    def __init__(self, env: GridParallelEnv, oracle: bool = True) -> None:
+        self.env = env
+        world = env.world
+        self.n = world.num_agents
+        self.memory = AgentMemory(self.n, world.width, world.height)
+        self._chooser = chooser_for(resolve(env.env_id).family) if oracle else None
+        self._images = np.zeros((self.n, env.view_size, env.view_size, 3), dtype=np.uint8)
+        self._text_cache: dict[tuple, str] = {}
+        self._id_cache: dict[tuple[str, ...], str] = {}
+        self._options_cache: dict[tuple, tuple[str, ...]] = {}
+        self._oracle_key: tuple | None = None
+        self.objects: list[tuple] = [()] * self.n
+        self.seen: list[frozenset] = [frozenset()] * self.n
+        self.texts: list[str] = [""] * self.n
+        self.options: list[tuple[str, ...]] = [()] * self.n
+        self.oracle: list[str] = [""] * self.n
+        self.carrying: list[tuple[int, int] | None] = [None] * self.n
+        self.context_id = ""
+
+    # -- following the env -------------------------------------------------------------------------
+    def reset(self, observations: dict[str, dict]) -> None:
+        self._oracle_key = None
+        self._read_images(observations)
+        world = self.env.world
+        self.memory.reset(self._images, np.asarray(world.agent_states.pos), np.asarray(world.agent_states.dir))
+        self._derive()
+
+    def update(self, observations: dict[str, dict]) -> None:
+        """Fold in one step's observations (agents already finished keep their last view)."""
+        self._read_images(observations)
+        world = self.env.world
+        self.memory.update(self._images, np.asarray(world.agent_states.pos), np.asarray(world.agent_states.dir))
+        self._derive()
+
+    def _read_images(self, observations: dict[str, dict]) -> None:
+        index = self.env.agent_index
+        for name, ob in observations.items():
+            self._images[index[name]] = ob["image"]
+
+    def _derive(self) -> None:
+        carry = np.asarray(self.env.world.agent_states)[:, _CARRY]
+        changed = self.memory.objects_changed
+        for a in range(self.n):
+            t, c = int(carry[a, 0]), int(carry[a, 1])
+            self.carrying[a] = None if t in (EMPTY, UNSEEN) else (t, c)
+            if changed[a]:
+                self.objects[a] = seen_objects(self.memory.maps[a])
+                self.seen[a] = frozenset((o[0], o[1]) for o in self.objects[a])
+        visible = self.memory.visible
+        for a in range(self.n):
+            others = tuple((b, self.carrying[b]) for b in range(self.n) if visible[a, b] and b != a)
+            key = (a, self.objects[a], self.carrying[a], others)
+            text = self._text_cache.get(key)
+            if text is None:
+                text = self._text_cache[key] = textmod.describe(a, self.objects[a], self.carrying[a], others)
+            self.texts[a] = text
+            okey = (self.objects[a], self.carrying[a])
+            opts = self._options_cache.get(okey)
+            if opts is None:
+                opts = self._options_cache[okey] = admissible(self.objects[a], self.carrying[a])
+            self.options[a] = opts
+        joint = tuple(self.texts)
+        cid = self._id_cache.get(joint)
+        if cid is None:
+            cid = self._id_cache[joint] = textmod.context_id(joint)
+        self.context_id = cid
+        if self._chooser is not None:
+            self._choose()
+
+    def _choose(self) -> None:
+        world = self.env.world
+        key = (hash(world.grid.state.tobytes()), tuple(self.carrying), tuple(self.objects))
+        if key == self._oracle_key:
+            return
+        self._oracle_key = key
+        choices = self._chooser(world, self.seen, self.carrying)  # type: ignore[misc]
+        for a, choice in enumerate(choices):
+            self.oracle[a] = choice if choice in self.options[a] else "explore"
+
+    # -- acting -----------------------------------------------------------------------------------
+    def skill_action(self, a: int, option: str) -> int:
+        """Agent ``a``'s primitive action under ``option`` (an option string) right now."""
+        world = self.env.world
+        pos = np.asarray(world.agent_states.pos)
+        occupied = np.zeros((world.width, world.height), dtype=np.bool_)
+        occupied[pos[:, 0], pos[:, 1]] = True
+        return skill_action(parse(option), self.memory.maps[a], pos[a], int(world.agent_states.dir[a]),
+                            occupied, self.memory.seen_at[a])
