@@ -6,14 +6,15 @@ agent never looked. It is what the text c(s) describes and what the scripted ski
 
 Rules: a cell is overwritten whenever it is in view; the agent's own cell is never read from its
 view (multigrid writes the carried object there); a cell showing another agent keeps what was
-remembered under it (or becomes empty floor if it was never seen).
+remembered under it if one can stand there (floor, goal, lava, an open door), else it becomes empty
+floor, or an open door (what was remembered is stale: a ball someone moved, a door opened).
 """
 
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from multigrid.core.constants import Type
+from multigrid.core.constants import State, Type
 
 UNSEEN = Type.unseen.to_index()
 EMPTY = Type.empty.to_index()
@@ -26,6 +27,7 @@ BOX = Type.box.to_index()
 GOAL = Type.goal.to_index()
 LAVA = Type.lava.to_index()
 AGENT = Type.agent.to_index()
+OPEN_STATE = State.open.to_index()
 
 #: Unit vectors of multigrid's directions: right, down, left, up.
 DIR_VEC = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]], dtype=np.int64)
@@ -57,8 +59,18 @@ def _update(memory, seen_at, now, images, pos, dirs, changed, visible):  # pragm
                     other = images[a, i, j, 1]
                     if other < n:
                         visible[a, other] = True
-                    if memory[a, wx, wy, 0] == UNSEEN:
+                    under = memory[a, wx, wy, 0]
+                    # an agent stands only where one can walk: anything else remembered there is stale
+                    if under == DOOR:
+                        if memory[a, wx, wy, 2] != OPEN_STATE:
+                            memory[a, wx, wy, 2] = OPEN_STATE
+                            objects_changed = True
+                    elif not (under == FLOOR or under == GOAL or under == LAVA):
+                        if under >= DOOR:
+                            objects_changed = True
                         memory[a, wx, wy, 0] = EMPTY
+                        memory[a, wx, wy, 1] = 0
+                        memory[a, wx, wy, 2] = 0
                     continue
                 c, s = images[a, i, j, 1], images[a, i, j, 2]
                 old_t = memory[a, wx, wy, 0]
@@ -86,8 +98,10 @@ class AgentMemory:
         self.maps[...] = UNSEEN
         self.seen_at[...] = -1
         self.clock = -1
-        self.maps[np.arange(len(pos)), pos[:, 0], pos[:, 1], 0] = EMPTY  # agents start on floor
+        agents = np.arange(len(pos))
+        self.maps[agents, pos[:, 0], pos[:, 1], 0] = EMPTY  # agents start on the floor
         self.update(images, pos, dirs)
+        self.seen_at[agents, pos[:, 0], pos[:, 1]] = self.clock
         self.objects_changed[:] = True
 
     def update(self, images: np.ndarray, pos: np.ndarray, dirs: np.ndarray) -> None:

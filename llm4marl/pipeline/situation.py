@@ -53,6 +53,7 @@ class SituationTracker:
     # -- following the env -------------------------------------------------------------------------
     def reset(self, observations: dict[str, dict]) -> None:
         self._oracle_key = None
+        self._signature: tuple[bytes, bytes] | None = None
         self._read_images(observations)
         world = self.env.world
         self.memory.reset(self._images, np.asarray(world.agent_states.pos), np.asarray(world.agent_states.dir))
@@ -73,6 +74,12 @@ class SituationTracker:
     def _derive(self) -> None:
         carry = np.asarray(self.env.world.agent_states)[:, _CARRY]
         changed = self.memory.objects_changed
+        # Texts, options and choices depend only on remembered objects, what agents hold and who
+        # sees whom: most steps change none of them.
+        signature = (carry.tobytes(), self.memory.visible.tobytes())
+        if signature == self._signature and not changed.any():
+            return
+        self._signature = signature
         for a in range(self.n):
             t, c = int(carry[a, 0]), int(carry[a, 1])
             self.carrying[a] = None if t in (EMPTY, UNSEEN) else (t, c)

@@ -1,0 +1,236 @@
+"""Opening, creating and writing datasets (format in :mod:`llm4marl.datasets.format`).
+
+Nothing is lost and nothing is half-written: every file (part or manifest) is written under a
+temporary name in its own directory, flushed to disk and renamed over its final name. The manifest
+is written after each part, and a dataset is reconciled with its parts when opened: a part that
+landed just before a kill is counted, temporary files left by a kill are removed. So after Ctrl-C or
+``kill -9`` only whole parts remain, and the manifest's counts match them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from llm4marl import __version__
+from llm4marl.datasets.format import (
+    MANIFEST,
+    OBSERVATION_PART_RE,
+    OBSERVATIONS,
+    PART_GLOB,
+    SCHEMA_VERSION,
+    TABLES,
+    TMP_SUFFIX,
+)
+from llm4marl.errors import UserError
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+def _fsync_dir(path: Path) -> None:
+    with contextlib.suppress(OSError):  # not every filesystem lets a directory be opened
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never a part."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_write_parquet(path: Path, table: pa.Table) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def _ensure_directory(root: Path) -> None:
+    if root.exists() and not root.is_dir():
+        raise UserError(f"{root} is a file, not a directory: give --out a directory (new or a dataset).")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        for table in TABLES:
+            (root / table).mkdir(exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=root, prefix=".write-probe.", suffix=TMP_SUFFIX)
+        os.close(fd)
+        os.unlink(probe)
+    except NotADirectoryError:
+        raise UserError(f"cannot create {root}: a part of that path is a file, not a directory.") from None
+    except OSError as e:
+        raise UserError(f"cannot write to {root} ({e.strerror}): choose a writable --out.") from None
+
+
+class Dataset:
+    """A dataset directory and its manifest. Use :meth:`open` or :meth:`create`."""
+
+    def __init__(self, root: Path, manifest: dict[str, Any]) -> None:
+        self.root = root
+        self.manifest = manifest
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    @classmethod
+    def open(cls, root: str | Path) -> Dataset:
+        """Open an existing dataset, reconciling its manifest with the parts on disk."""
+        root = Path(root)
+        path = root / MANIFEST
+        if not root.exists():
+            raise UserError(f"no dataset at {root}: the directory does not exist (run `llm4marl collect` first).")
+        if not path.is_file():
+            raise UserError(f"{root} is not a dataset: it has no {MANIFEST} (run `llm4marl collect --out {root}`).")
+        try:
+            manifest = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise UserError(f"{path} is corrupt ({e}); restore it or rebuild the dataset.") from None
+        version = manifest.get("schema_version") if isinstance(manifest, dict) else None
+        if version != SCHEMA_VERSION:
+            raise UserError(
+                f"{root} has dataset schema version {version!r}; this llm4marl ({__version__}) reads version "
+                f"{SCHEMA_VERSION}. Use a matching llm4marl or re-collect the dataset."
+            )
+        dataset = cls(root, manifest)
+        dataset.reconcile()
+        return dataset
+
+    @classmethod
+    def create(cls, root: str | Path, env: dict[str, Any], option_vocabulary: list[str]) -> Dataset:
+        """Open the dataset at ``root`` for appending, or create it. ``env`` is ``{"id", "kwargs"}``;
+        an existing dataset must hold the same env, kwargs and option vocabulary."""
+        root = Path(root)
+        _ensure_directory(root)
+        if (root / MANIFEST).exists():
+            dataset = cls.open(root)
+            have = dataset.manifest["env"]
+            if have != env:
+                raise UserError(
+                    f"{root} holds a dataset of {have['id']} {have['kwargs']}; this run is for {env['id']} "
+                    f"{env['kwargs']}. Use another --out, or the same --env and options."
+                )
+            if dataset.manifest["option_vocabulary"] != list(option_vocabulary):
+                raise UserError(f"{root} was made with another option vocabulary; use another --out.")
+            return dataset
+        leftovers = [p for t in TABLES for p in (root / t).glob(PART_GLOB)]
+        if leftovers:
+            raise UserError(f"{root} has parts but no {MANIFEST}: it is not a dataset this tool wrote; use another --out.")
+        manifest = {
+            "schema_version": SCHEMA_VERSION,
+            "created_by": f"llm4marl {__version__}",
+            "created_at": now_iso(),
+            "env": env,
+            "option_vocabulary": list(option_vocabulary),
+            "runs": {},
+            "parts": {t: {} for t in TABLES},
+            "counts": {},
+        }
+        dataset = cls(root, manifest)
+        dataset._recount()
+        dataset.save()
+        return dataset
+
+    # -- parts ------------------------------------------------------------------------------------
+    def part_paths(self, table: str) -> list[Path]:
+        return sorted((self.root / table).glob(PART_GLOB))
+
+    def write_part(self, table: str, name: str, data: pa.Table) -> Path:
+        """Write one part atomically, then record it in the manifest."""
+        path = self.root / table / name
+        if path.exists():
+            raise FileExistsError(f"part {path} exists already")
+        atomic_write_parquet(path, data)
+        self.manifest["parts"][table][name] = data.num_rows
+        self._recount()
+        self.save()
+        return path
+
+    def reconcile(self) -> bool:
+        """Make the manifest list exactly the parts on disk; remove temporary files. True if it
+        had to change anything (a kill between a part's rename and the manifest's write)."""
+        changed = False
+        for table in TABLES:
+            directory = self.root / table
+            if not directory.is_dir():
+                continue
+            for tmp in directory.glob(f".*{TMP_SUFFIX}"):
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+            listed = self.manifest.setdefault("parts", {}).setdefault(table, {})
+            on_disk = {p.name: p for p in directory.glob(PART_GLOB)}
+            for name in set(listed) - set(on_disk):
+                del listed[name]
+                changed = True
+            for name in set(on_disk) - set(listed):
+                try:
+                    listed[name] = pq.read_metadata(on_disk[name]).num_rows
+                except (pa.ArrowInvalid, OSError) as e:
+                    raise UserError(f"part {on_disk[name]} is corrupt ({e}); delete it and rerun the stage.") from None
+                changed = True
+        for tmp in self.root.glob(f".*{TMP_SUFFIX}"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+        if changed:
+            self._recount()
+            self.save()
+        return changed
+
+    def episodes_done(self, run: str) -> set[int]:
+        """Episode indices of ``run`` that are in observation parts."""
+        done: set[int] = set()
+        for name in self.manifest["parts"][OBSERVATIONS]:
+            m = OBSERVATION_PART_RE.match(name)
+            if m and m["run"] == run:
+                done.update(range(int(m["first"]), int(m["last"]) + 1))
+        return done
+
+    def _recount(self) -> None:
+        parts = self.manifest["parts"]
+        episodes: dict[str, int] = {}
+        for name in parts[OBSERVATIONS]:
+            m = OBSERVATION_PART_RE.match(name)
+            if m:
+                episodes[m["run"]] = episodes.get(m["run"], 0) + int(m["last"]) - int(m["first"]) + 1
+        self.manifest["counts"] = {
+            "observation_rows": sum(parts[OBSERVATIONS].values()),
+            "episodes": sum(episodes.values()),
+            "episodes_per_run": dict(sorted(episodes.items())),
+            **{f"{t}_parts": len(parts[t]) for t in TABLES},
+            **{f"{t}_rows": sum(parts[t].values()) for t in TABLES if t != OBSERVATIONS},
+        }
+
+    def save(self) -> None:
+        atomic_write_bytes(self.root / MANIFEST, (json.dumps(self.manifest, indent=2) + "\n").encode())
+
+    def glob(self, table: str) -> str:
+        """The glob DuckDB or pyarrow reads a table's parts with."""
+        return str(self.root / table / PART_GLOB)

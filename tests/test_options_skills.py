@@ -1,0 +1,135 @@
+"""Admissible options, scripted skills and the scripted chooser."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from multigrid.core.constants import Color, State
+
+from llm4marl.envs import env_ids, make
+from llm4marl.envs.memory import BALL, DOOR, EMPTY, KEY, LAVA, WALL
+from llm4marl.pipeline.options import VOCABULARY, admissible, parse
+from llm4marl.pipeline.rollout import oracle_episode
+from llm4marl.pipeline.skills import FORWARD, LEFT, NOOP, PICKUP, RIGHT, TOGGLE, skill_action
+
+RED, BLUE, GREY = Color.red.to_index(), Color.blue.to_index(), Color.grey.to_index()
+LOCKED, CLOSED, OPEN = State.locked.to_index(), State.closed.to_index(), State.open.to_index()
+
+
+def test_admissible_options_follow_what_is_seen_and_held():
+    seen = [(KEY, RED, 0), (DOOR, BLUE, LOCKED), (DOOR, RED, CLOSED), (BALL, GREY, 0)]
+    assert admissible(seen, None) == (
+        "explore", "go to red key", "go to grey ball", "go to red door", "go to blue door",
+        "pick up red key", "pick up grey ball", "open red door", "wait")
+    held = admissible([(DOOR, BLUE, LOCKED)], (KEY, BLUE))
+    assert held == ("explore", "go to blue door", "open blue door", "drop blue key", "wait")
+    # a locked door is no option without its key, an open one never
+    assert "open blue door" not in admissible([(DOOR, BLUE, LOCKED)], (KEY, RED))
+    assert "open red door" not in admissible([(DOOR, RED, OPEN)], None)
+    assert admissible([], None) == ("explore", "wait")
+
+
+def test_vocabulary_is_unique_and_parses_back():
+    assert len(set(VOCABULARY)) == len(VOCABULARY)
+    assert all(str(parse(name)) == name for name in VOCABULARY)
+    with pytest.raises(KeyError, match="unknown option 'fly'"):
+        parse("fly")
+
+
+def _room(width=7, height=5):
+    """A remembered map: walls around, empty inside."""
+    memory = np.zeros((width, height, 3), dtype=np.uint8)
+    memory[..., 0] = WALL
+    memory[1:-1, 1:-1, 0] = EMPTY
+    return memory
+
+
+def test_go_to_walks_then_faces_then_stops():
+    memory = _room()
+    memory[5, 2] = (KEY, RED, 0)
+    free = np.zeros(memory.shape[:2], bool)
+    option = parse("go to red key")
+    # at (1, 2) facing right: walk forward
+    assert skill_action(option, memory, (1, 2), 0, free) == FORWARD
+    # next to the key facing up: turn right to face it
+    assert skill_action(option, memory, (4, 2), 3, free) == RIGHT
+    # facing it: done
+    assert skill_action(option, memory, (4, 2), 0, free) == NOOP
+    assert skill_action(parse("pick up red key"), memory, (4, 2), 0, free) == PICKUP
+
+
+def test_open_toggles_only_when_facing_the_door():
+    memory = _room()
+    memory[6, 2] = (DOOR, BLUE, CLOSED)
+    free = np.zeros(memory.shape[:2], bool)
+    assert skill_action(parse("open blue door"), memory, (5, 2), 0, free) == TOGGLE
+    assert skill_action(parse("open blue door"), memory, (5, 2), 1, free) == LEFT
+
+
+def test_skills_never_walk_into_lava_nor_unseen_cells():
+    memory = _room()
+    memory[3, 1:4] = (LAVA, RED, 0)  # a lava wall with one gap at (3, 3)? no: full column
+    memory[3, 3] = (EMPTY, 0, 0)
+    memory[5, 1] = (KEY, RED, 0)
+    free = np.zeros(memory.shape[:2], bool)
+    option = parse("go to red key")
+    pos, d = (2, 1), 0  # facing the lava at (3, 1)
+    for _ in range(20):
+        action = skill_action(option, memory, pos, d, free)
+        if action == NOOP:
+            break
+        if action == FORWARD:
+            nxt = (pos[0] + (1, 0, -1, 0)[d], pos[1] + (0, 1, 0, -1)[d])
+            assert memory[nxt][0] != LAVA
+            pos = nxt
+        else:
+            d = (d + (1 if action == RIGHT else -1)) % 4
+    assert action == NOOP and pos in ((4, 1), (5, 2))
+
+
+def test_unreachable_target_falls_back_to_exploring():
+    memory = _room()
+    memory[5, 2] = (KEY, RED, 0)
+    memory[4, 1:4, 0] = WALL  # walled off
+    memory[2, 3, 0] = 0  # an unseen cell to explore
+    free = np.zeros(memory.shape[:2], bool)
+    explore = skill_action(parse("explore"), memory, (1, 1), 0, free)
+    assert skill_action(parse("go to red key"), memory, (1, 1), 0, free) == explore
+
+
+def test_drop_avoids_the_cells_beside_doors():
+    memory = _room()
+    memory[6, 2] = (DOOR, BLUE, CLOSED)
+    free = np.zeros(memory.shape[:2], bool)
+    drop = parse("drop red key")
+    # facing (5, 2), beside the door: not there
+    assert skill_action(drop, memory, (4, 2), 0, free) != 4
+    # facing (3, 2), far from the door: drop
+    assert skill_action(drop, memory, (2, 2), 0, free) == 4
+    # but not onto another agent
+    occupied = free.copy()
+    occupied[3, 2] = True
+    assert skill_action(drop, memory, (2, 2), 0, occupied) != 4
+
+
+@pytest.mark.parametrize("env_id", env_ids())
+def test_scripted_chooser_solves_every_env(env_id):
+    results = [oracle_episode(env_id, seed) for seed in range(30)]
+    assert np.mean([r.success for r in results]) >= 0.98
+    assert all(r.choices_admissible for r in results)
+    assert all(r.reward > 0 for r in results if r.success)
+
+
+@pytest.mark.parametrize("env_id,agents", [("RedBlueDoors-6x6", 1), ("RedBlueDoors-6x6", 3),
+                                           ("LockedHallway-4Rooms", 1), ("LockedHallway-2Rooms", 4),
+                                           ("BlockedUnlockPickup", 1), ("BlockedUnlockPickup", 3),
+                                           ("SimpleDoorKey", 2)])
+def test_scripted_chooser_with_other_agent_counts(env_id, agents):
+    results = [oracle_episode(env_id, seed, agents=agents) for seed in range(15)]
+    assert np.mean([r.success for r in results]) >= 0.98
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", env_ids())
+def test_scripted_chooser_over_100_seeds(env_id):
+    assert np.mean([oracle_episode(env_id, seed).success for seed in range(100)]) >= 0.98
