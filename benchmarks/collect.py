@@ -71,7 +71,8 @@ def main() -> None:
         print(f"env {args.env}, {args.steps:,} agent-steps per measurement, {args.repeats} pairs")
         print(f"raw random stepping      {np.median(raws):>10,.0f} agent-steps/s")
         print(f"collect --policy random  {np.median(cols):>10,.0f} agent-steps/s")
-        print(f"ratio collect/raw        {np.median(ratio):>10.2f}   (pairs: {', '.join(f'{x:.2f}' for x in ratio)}; goal >= 0.5)")
+        pairs = ", ".join(f"{x:.2f}" for x in ratio)
+        print(f"ratio collect/raw        {np.median(ratio):>10.2f}   (pairs: {pairs}; goal >= 0.5)")
         print(f"bytes on disk            {np.median(sizes):>10.1f}   per agent-step")
         for policy in ("skills", "oracle"):
             rate, size = collect_rate(args.env, args.steps // 4, policy, Path(tmp) / "extra")

@@ -60,8 +60,10 @@ def _parse_env_args(items: list[str]) -> dict[str, Any]:
     return out
 
 
-EnvOpt = Annotated[str, typer.Option("--env", "-e", help="Env id (see `llm4marl envs`); a bare name is its newest version.")]
-EnvArgsOpt = Annotated[list[str] | None, typer.Option("--env-arg", help="Env keyword argument KEY=VALUE; repeatable (agents=3).")]
+EnvOpt = Annotated[str, typer.Option(
+    "--env", "-e", help="Env id (see `llm4marl envs`); a bare name is its newest version.")]
+EnvArgsOpt = Annotated[list[str] | None, typer.Option(
+    "--env-arg", help="Env keyword argument KEY=VALUE; repeatable (agents=3).")]
 SeedOpt = Annotated[int, typer.Option("--seed", "-s", help="Seed: the same seed reproduces the same data.")]
 
 
@@ -122,7 +124,13 @@ def collect(
             rate = f"{steps / (time.perf_counter() - t0):,.0f} agent-steps/s"
             progress.update(task, completed=done, total=total, rate=rate)
 
-        result = run_collect(config, on_episode=on_episode)
+        try:
+            result = run_collect(config, on_episode=on_episode)
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print(f"[yellow]interrupted:[/] whole parts are kept in {out}; "
+                              "rerun the same command to resume.")
+            raise typer.Exit(130) from None
     counts = result.manifest["counts"]
     skipped = f", {result.episodes_skipped} already there" if result.episodes_skipped else ""
     console.print(

@@ -20,7 +20,7 @@ REQUIRED = {
 
 
 def test_required_ids_are_registered():
-    assert REQUIRED <= set(ALL_IDS)
+    assert set(ALL_IDS) >= REQUIRED
 
 
 @pytest.mark.parametrize("env_id", ALL_IDS)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from multigrid.core.constants import Color, State
 
-from llm4marl.envs import env_ids, make
+from llm4marl.envs import env_ids
 from llm4marl.envs.memory import BALL, DOOR, EMPTY, KEY, LAVA, WALL
 from llm4marl.pipeline.options import VOCABULARY, admissible, parse
 from llm4marl.pipeline.rollout import oracle_episode

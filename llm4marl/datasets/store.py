@@ -143,7 +143,8 @@ class Dataset:
             return dataset
         leftovers = [p for t in TABLES for p in (root / t).glob(PART_GLOB)]
         if leftovers:
-            raise UserError(f"{root} has parts but no {MANIFEST}: it is not a dataset this tool wrote; use another --out.")
+            raise UserError(
+                f"{root} has parts but no {MANIFEST}: it is not a dataset this tool wrote; use another --out.")
         manifest = {
             "schema_version": SCHEMA_VERSION,
             "created_by": f"llm4marl {__version__}",

@@ -16,7 +16,7 @@ Replaces multigrid's own ``multigrid.pettingzoo`` wrapper, which breaks under gy
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -33,7 +33,8 @@ AGENT_STATE_FEATURES = AgentState.dim - AgentState.DIR
 class GridParallelEnv(ParallelEnv):
     """PettingZoo view of a :class:`multigrid.base.MultiGridEnv` (see module doc)."""
 
-    metadata = {"render_modes": ["rgb_array"], "is_parallelizable": True, "name": "llm4marl_grid"}
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array"], "is_parallelizable": True, "name": "llm4marl_grid"}
 
     def __init__(self, world: MultiGridEnv, env_id: str, seed: int | None = None) -> None:
         self.world = world
@@ -49,7 +50,7 @@ class GridParallelEnv(ParallelEnv):
         self._noop_actions = dict.fromkeys(range(world.num_agents), NOOP)
 
     # -- spaces ----------------------------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo asks
+    @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo asks
     def observation_space(self, agent: str) -> spaces.Space:
         v = self.view_size
         return spaces.Dict({
@@ -57,7 +58,7 @@ class GridParallelEnv(ParallelEnv):
             "direction": spaces.Discrete(4),
         })
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Space:
         return spaces.Discrete(len(Action))
 

@@ -16,9 +16,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from llm4marl.errors import UserError
 from llm4marl.envs.adapter import GridParallelEnv
 from llm4marl.envs.worlds import BlockedUnlockPickup, DoorKey, LockedHallway, RedBlueDoors
+from llm4marl.errors import UserError
 
 #: Keyword arguments every world takes (multigrid's MultiGridEnv.__init__), besides its own.
 COMMON_KWARGS = frozenset({

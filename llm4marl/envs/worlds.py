@@ -22,7 +22,6 @@ from typing import Any
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # multigrid imports pygame at import time
 
-import numpy as np
 from multigrid.base import MultiGridEnv
 from multigrid.core.actions import Action
 from multigrid.core.constants import Type

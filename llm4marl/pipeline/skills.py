@@ -7,7 +7,8 @@ remembered map (never over cells it has not seen, never into lava).
   it) and holds no agent, then ``drop``;
 - explore: head for the nearest cell next to one never seen (closed doors are walls here: exploring
   must never open a door, RedBlueDoors punishes the wrong one); with nothing left to see, go and
-  look again at the shut door it saw longest ago (another agent may have opened it), else turn;
+  look again at the shut doors and objects it saw longest ago (another agent may have opened or
+  moved them since), else turn;
 - wait: ``done``, a no-op.
 
 A skill whose target cannot be reached on the remembered map explores instead. The skills are
@@ -20,7 +21,7 @@ import numba as nb
 import numpy as np
 from multigrid.core.actions import Action
 
-from llm4marl.envs.memory import DIR_VEC, DOOR, EMPTY, FLOOR, GOAL, UNSEEN
+from llm4marl.envs.memory import BALL, BOX, DIR_VEC, DOOR, EMPTY, FLOOR, GOAL, KEY, UNSEEN
 from llm4marl.pipeline.options import DROP, EXPLORE, GO_TO, OPEN, OPEN_VERB, PICK_UP, WAIT, Option
 
 LEFT, RIGHT, FORWARD = int(Action.left), int(Action.right), int(Action.forward)
@@ -114,15 +115,15 @@ def _explore(passable: np.ndarray, memory: np.ndarray, seen_at: np.ndarray | Non
     if action >= 0:
         return int(action)
     # Nothing unseen within reach, but what is remembered may be stale (a door another agent has
-    # opened since): go and look again at the shut door seen longest ago.
+    # opened, a key it has taken away): go and look again at what blocks the way, oldest first.
     if seen_at is not None:
-        shut = (memory[..., 0] == DOOR) & (memory[..., 2] != OPEN)
-        if shut.any():
-            last = seen_at[shut].min()
-            if last < seen_at.max():  # not in view right now
-                action = approach(passable, shut & (seen_at == last), x, y, d)
-                if action >= 0:
-                    return int(action)
+        types = memory[..., 0]
+        blocking = ((types == DOOR) & (memory[..., 2] != OPEN)) | (types == KEY) | (types == BALL) | (types == BOX)
+        blocking &= seen_at < seen_at.max()  # not in view right now
+        for last in np.unique(seen_at[blocking])[:4]:
+            action = approach(passable, blocking & (seen_at == last), x, y, d)
+            if action >= 0:
+                return int(action)
     return LEFT
 
 

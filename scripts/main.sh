@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The main job on the embedded defaults: set up, collect exploratory rollouts of RedBlueDoors-6x6,
+# and look at what was written with DuckDB. Rerunning it resumes (nothing is collected twice).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+source scripts/setup.sh
+DATA=${DATA:-data/rbd}
+llm4marl envs
+llm4marl collect --env RedBlueDoors-6x6 --episodes "${EPISODES:-200}" --policy skills --seed 0 --out "$DATA"
+python - "$DATA" <<'PY'
+import sys
+import duckdb
+
+rows = f"'{sys.argv[1]}/observations/*.parquet'"
+print("\nWhat was collected (DuckDB over the Parquet parts):")
+duckdb.sql(f"""select sum(n) as agent_steps, count(*) as episodes, round(avg(success::int), 3) as success_rate,
+                      (select count(distinct context_id) from {rows}) as distinct_contexts,
+                      (select count(distinct text) from {rows}) as distinct_texts
+               from (select run, episode, count(*) as n, bool_or(reward > 0) as success
+                     from {rows} group by run, episode)""").show()
+print("The most frequent situations and what the scripted chooser would do there:")
+duckdb.sql(f"""select text, oracle_option, count(*) as n from {rows}
+               group by all order by n desc limit 8""").show(max_width=200)
+PY

@@ -1,0 +1,49 @@
+"""The CLI hands off to the library and turns bad input into one clear line, exit code 2."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from llm4marl.cli import app
+from llm4marl.envs import env_ids
+
+runner = CliRunner()
+
+
+def test_envs_lists_every_id_once():
+    result = runner.invoke(app, ["envs"])
+    assert result.exit_code == 0
+    for env_id in env_ids():
+        assert result.output.count(env_id) == 1
+
+
+def test_collect_writes_a_dataset(tmp_path: Path):
+    out = tmp_path / "d"
+    result = runner.invoke(app, ["collect", "--env", "RedBlueDoors-6x6", "--episodes", "3", "--policy", "oracle",
+                                 "--seed", "2", "--env-arg", "max_steps=100", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "wrote 3 episodes" in result.output and "run oracle-s2" in result.output
+    assert (out / "manifest.json").is_file() and list((out / "observations").glob("part-*.parquet"))
+
+
+def test_bad_input_is_one_clear_line(tmp_path: Path):
+    cases = [
+        (["collect", "--env", "Nope", "--out", str(tmp_path / "x")], "unknown env id 'Nope'"),
+        (["collect", "--env", "RedBlueDoors-6x6", "--env-arg", "agents", "--out", str(tmp_path / "x")],
+         "--env-arg takes KEY=VALUE"),
+        (["collect", "--env", "RedBlueDoors-6x6", "--env-arg", "wings=2", "--out", str(tmp_path / "x")],
+         "does not take wings"),
+        (["collect", "--env", "RedBlueDoors-6x6", "--episodes", "0", "--out", str(tmp_path / "x")],
+         "--episodes must be at least 1"),
+    ]
+    for args, message in cases:
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2, (args, result.output)
+        assert message in result.output and "Traceback" not in result.output
+
+
+def test_help_has_examples():
+    result = runner.invoke(app, ["collect", "--help"])
+    assert result.exit_code == 0 and "Examples" in result.output
