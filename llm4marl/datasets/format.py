@@ -52,4 +52,43 @@ OBSERVATION_SCHEMA = pa.schema([
     pa.field("truncated", pa.bool_(), nullable=False),
 ], metadata={"llm4marl.schema_version": str(SCHEMA_VERSION)})
 
-SCHEMAS = {OBSERVATIONS: OBSERVATION_SCHEMA}
+#: Label and transcript parts of one labelling batch share a name: ``part-{teacher_id}-{batch}.parquet``.
+LABEL_PART = "part-{teacher}-{batch}.parquet"
+LABEL_PART_RE = re.compile(r"^part-(?P<teacher>[0-9a-f]{12})-(?P<batch>[0-9a-f]+)\.parquet$")
+
+#: One row per (joint situation, agent, debate round): the teacher's distribution there.
+LABEL_SCHEMA = pa.schema([
+    pa.field("context_id", pa.string(), nullable=False),
+    pa.field("agent", pa.int8(), nullable=False),
+    pa.field("round", pa.int8(), nullable=False),          # debate round, from 1
+    pa.field("options", pa.list_(pa.string()), nullable=False),
+    pa.field("probs", pa.list_(pa.float64()), nullable=False),  # Pr_LLM(option), sums to 1
+    pa.field("choice", pa.string(), nullable=False),       # the most probable option
+    pa.field("valid", pa.bool_(), nullable=False),         # sample mode: False = no valid reply, uniform
+    pa.field("text", pa.string(), nullable=False),         # the agent's c(s)
+    pa.field("mode", pa.string(), nullable=False),         # score | sample
+    pa.field("teacher_id", pa.string(), nullable=False),   # hash of everything that shapes a label
+    pa.field("model", pa.string(), nullable=False),
+    pa.field("model_sha256", pa.string(), nullable=False),
+    pa.field("prompt_sha256", pa.string(), nullable=False),
+    pa.field("created_at", pa.string(), nullable=False),
+], metadata={"llm4marl.schema_version": str(SCHEMA_VERSION)})
+
+#: One row per LLM call.
+TRANSCRIPT_SCHEMA = pa.schema([
+    pa.field("call_id", pa.string(), nullable=False),
+    pa.field("context_id", pa.string(), nullable=False),
+    pa.field("agent", pa.int8(), nullable=False),
+    pa.field("round", pa.int8(), nullable=False),
+    pa.field("prompt", pa.string(), nullable=False),
+    pa.field("response", pa.string(), nullable=False),      # generated text (score mode: the reasoning)
+    pa.field("option_scores", pa.list_(pa.float64())),      # score mode: log-likelihood per option
+    pa.field("parsed", pa.string()),                        # sample mode: the option read from the reply
+    pa.field("prompt_tokens", pa.int32(), nullable=False),
+    pa.field("completion_tokens", pa.int32(), nullable=False),
+    pa.field("latency_s", pa.float64(), nullable=False),
+    pa.field("seed", pa.int64(), nullable=False),
+    pa.field("teacher_id", pa.string(), nullable=False),
+], metadata={"llm4marl.schema_version": str(SCHEMA_VERSION)})
+
+SCHEMAS = {OBSERVATIONS: OBSERVATION_SCHEMA, LABELS: LABEL_SCHEMA, TRANSCRIPTS: TRANSCRIPT_SCHEMA}

@@ -10,10 +10,13 @@ landed just before a kill is counted, temporary files left by a kill are removed
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import socket
 import tempfile
 from datetime import UTC, datetime
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +25,7 @@ import pyarrow.parquet as pq
 
 from llm4marl import __version__
 from llm4marl.datasets.format import (
+    LABELS,
     MANIFEST,
     OBSERVATION_PART_RE,
     OBSERVATIONS,
@@ -31,6 +35,9 @@ from llm4marl.datasets.format import (
     TMP_SUFFIX,
 )
 from llm4marl.errors import UserError
+
+
+LOCK = ".lock"
 
 
 def now_iso() -> str:
@@ -46,9 +53,34 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
+def _tmp_prefix(path: Path) -> str:
+    # the owner's host and pid are in the name: only a dead writer's leftovers are ever removed
+    return f".{path.name}.{socket.gethostname()}.{os.getpid()}."
+
+
+def _remove_orphan_tmp(root: Path) -> None:
+    host = socket.gethostname()
+    for tmp in [*root.glob(f".*{TMP_SUFFIX}"), *(p for t in TABLES for p in (root / t).glob(f".*{TMP_SUFFIX}"))]:
+        head, pid, _random, _suffix = ([*tmp.name.rsplit(".", 3)] + ["", "", ""])[:4]
+        if not pid.isdigit() or not head.endswith(f".{host}") or _alive(int(pid)):
+            continue
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` so that readers see the old file or the new one, never a part."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path), suffix=TMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -62,8 +94,17 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
-def atomic_write_parquet(path: Path, table: pa.Table) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+STATS_KEY = b"llm4marl.stats"
+
+
+def atomic_write_parquet(path: Path, table: pa.Table, stats: dict[str, Any] | None = None) -> None:
+    """Write a Parquet part atomically; ``stats`` travel in its footer (the manifest can be rebuilt
+    from the parts alone)."""
+    if stats is not None:
+        meta = dict(table.schema.metadata or {})
+        meta[STATS_KEY] = json.dumps(stats).encode()
+        table = table.replace_schema_metadata(meta)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path), suffix=TMP_SUFFIX)
     os.close(fd)
     try:
         pq.write_table(table, tmp, compression="zstd")
@@ -91,6 +132,17 @@ def _ensure_directory(root: Path) -> None:
         raise UserError(f"cannot create {root}: a part of that path is a file, not a directory.") from None
     except OSError as e:
         raise UserError(f"cannot write to {root} ({e.strerror}): choose a writable --out.") from None
+
+
+def _part_entry(path: Path) -> dict[str, Any]:
+    """The manifest entry of a part, read from its footer."""
+    try:
+        meta = pq.read_metadata(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise UserError(f"part {path} is corrupt ({e}); delete it and rerun the stage.") from None
+    kv = meta.metadata or {}
+    stats = json.loads(kv[STATS_KEY]) if STATS_KEY in kv else {}
+    return {**stats, "rows": meta.num_rows}
 
 
 class Dataset:
@@ -164,46 +216,62 @@ class Dataset:
     def part_paths(self, table: str) -> list[Path]:
         return sorted((self.root / table).glob(PART_GLOB))
 
-    def write_part(self, table: str, name: str, data: pa.Table) -> Path:
-        """Write one part atomically, then record it in the manifest."""
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[dict[str, Any]]:
+        """Read-modify-write the manifest under an exclusive lock, so that several writers (label
+        shards, say) never lose each other's updates. Yields the freshly read manifest."""
+        with open(self.root / LOCK, "a+") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                    self.manifest = json.loads((self.root / MANIFEST).read_text())
+                yield self.manifest
+                self._recount()
+                self.save()
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
+    def write_part(self, table: str, name: str, data: pa.Table, stats: dict[str, Any] | None = None) -> Path:
+        """Write one part atomically, then record it (and its ``stats``) in the manifest."""
         path = self.root / table / name
         if path.exists():
             raise FileExistsError(f"part {path} exists already")
-        atomic_write_parquet(path, data)
-        self.manifest["parts"][table][name] = data.num_rows
-        self._recount()
-        self.save()
+        entry = {"rows": data.num_rows, **(stats or {})}
+        atomic_write_parquet(path, data, entry)
+        with self.locked() as manifest:
+            manifest["parts"][table][name] = entry
         return path
 
-    def reconcile(self) -> bool:
-        """Make the manifest list exactly the parts on disk; remove temporary files. True if it
-        had to change anything (a kill between a part's rename and the manifest's write)."""
-        changed = False
+    def remove_part(self, table: str, name: str) -> None:
+        with self.locked() as manifest:
+            with contextlib.suppress(FileNotFoundError):
+                (self.root / table / name).unlink()
+            manifest["parts"][table].pop(name, None)
+
+    def _scan(self) -> dict[str, tuple[set[str], dict[str, Path]]]:
+        """Per table: the part names the manifest lists that are gone, and the parts it misses."""
+        out = {}
         for table in TABLES:
             directory = self.root / table
-            if not directory.is_dir():
-                continue
-            for tmp in directory.glob(f".*{TMP_SUFFIX}"):
-                with contextlib.suppress(OSError):
-                    tmp.unlink()
             listed = self.manifest.setdefault("parts", {}).setdefault(table, {})
-            on_disk = {p.name: p for p in directory.glob(PART_GLOB)}
-            for name in set(listed) - set(on_disk):
-                del listed[name]
-                changed = True
-            for name in set(on_disk) - set(listed):
-                try:
-                    listed[name] = pq.read_metadata(on_disk[name]).num_rows
-                except (pa.ArrowInvalid, OSError) as e:
-                    raise UserError(f"part {on_disk[name]} is corrupt ({e}); delete it and rerun the stage.") from None
-                changed = True
-        for tmp in self.root.glob(f".*{TMP_SUFFIX}"):
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-        if changed:
-            self._recount()
-            self.save()
-        return changed
+            on_disk = {p.name: p for p in directory.glob(PART_GLOB)} if directory.is_dir() else {}
+            out[table] = (set(listed) - set(on_disk), {n: p for n, p in on_disk.items() if n not in listed})
+        return out
+
+    def reconcile(self) -> bool:
+        """Make the manifest list exactly the parts on disk and remove temporary files that no live
+        writer owns. True if the manifest had to change (a kill between a part's rename and the
+        manifest's write). A dataset that needs no change is never written to (it may be read-only)."""
+        _remove_orphan_tmp(self.root)
+        if not any(gone or new for gone, new in self._scan().values()):
+            return False
+        with self.locked() as manifest:
+            for table, (gone, new) in self._scan().items():
+                for name in gone:
+                    del manifest["parts"][table][name]
+                for name, path in new.items():
+                    manifest["parts"][table][name] = _part_entry(path)
+        return True
 
     def episodes_done(self, run: str) -> set[int]:
         """Episode indices of ``run`` that are in observation parts."""
@@ -221,12 +289,19 @@ class Dataset:
             m = OBSERVATION_PART_RE.match(name)
             if m:
                 episodes[m["run"]] = episodes.get(m["run"], 0) + int(m["last"]) - int(m["first"]) + 1
+        per_teacher: dict[str, dict[str, int]] = {}
+        for entry in parts[LABELS].values():
+            counts = per_teacher.setdefault(entry.get("teacher_id", "?"), {"contexts": 0, "invalid_contexts": 0,
+                                                                           "llm_calls": 0})
+            for key in counts:
+                counts[key] += int(entry.get(key, 0))
         self.manifest["counts"] = {
-            "observation_rows": sum(parts[OBSERVATIONS].values()),
+            "observation_rows": sum(e["rows"] for e in parts[OBSERVATIONS].values()),
             "episodes": sum(episodes.values()),
             "episodes_per_run": dict(sorted(episodes.items())),
             **{f"{t}_parts": len(parts[t]) for t in TABLES},
-            **{f"{t}_rows": sum(parts[t].values()) for t in TABLES if t != OBSERVATIONS},
+            **{f"{t}_rows": sum(e["rows"] for e in parts[t].values()) for t in TABLES if t != OBSERVATIONS},
+            "labels_per_teacher": dict(sorted(per_teacher.items())),
         }
 
     def save(self) -> None:

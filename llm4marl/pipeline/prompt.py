@@ -1,0 +1,163 @@
+"""Prompt templates: versioned text files, in a completion form a base model can follow.
+
+A template file is a small header, a ``---`` line, then the body::
+
+    name: kshot
+    version: 1
+    description: four short worked situations, then the situation
+    reasoning_tokens: 0          # free text generated before the answer (the paper's CoT steps)
+    answer_cue: Action: {        # the option's text follows this cue, closed by "}"
+    answer_line: Action: {       # (reasoning templates) appended when the reasoning ran out of tokens
+    ---
+    $task
+    Observation: $observation
+    $debate
+    Action: {
+
+Placeholders: ``$task`` (the env's task in one or two sentences), ``$observation`` (the agent's text
+c(s)), ``$agent`` (its number, from 1), ``$options`` (its admissible options, comma separated),
+``$debate`` (in debate rounds, one line "Agent j performs X." per other agent; empty in round 1).
+The body ends where the model writes: right after the answer cue, or, with ``reasoning_tokens``,
+where its reasoning starts. The sha256 of the file's bytes identifies the template in every label.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import string
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from llm4marl.errors import UserError
+
+BUILTIN = ("kshot", "zeroshot", "options", "cot")
+PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate"})
+#: The terminator closing every option: "pick up" cannot take the mass of "pick up red key".
+CLOSE = "}"
+
+#: What each env family's task is, in words.
+TASKS = {
+    "redbluedoors": "The agents are in a room with a red door and a blue door. They must open the red door "
+                    "first and then the blue door; opening the blue door first fails.",
+    "lockedhallway": "The agents are in a hallway with locked rooms. A locked door opens only with the key of "
+                     "its colour, and a key may lie inside another locked room. They must unlock every door.",
+    "blockedunlockpickup": "A ball blocks a locked door. The agents must move the ball, pick up the key, open "
+                           "the door and pick up the box behind it.",
+    "doorkey": "The agent is in a room with a locked door that opens only with the key of its colour. "
+               "It must open the door.",
+}
+LAVA_NOTE = " Stepping into lava ends the episode."
+
+
+@dataclass(frozen=True)
+class Template:
+    name: str
+    version: int
+    description: str
+    reasoning_tokens: int
+    answer_cue: str
+    answer_line: str  # written after reasoning that stopped without reaching the cue ($agent allowed)
+    body: str
+    sha256: str
+    source: str  # "builtin:kshot" or a file path
+
+    @property
+    def lists_options(self) -> bool:
+        return "$options" in self.body
+
+    def render(self, task: str, observation: str, agent: int, options: tuple[str, ...],
+               debate: str = "") -> str:
+        body = self.body.replace("$debate\n", "${debate}")
+        return string.Template(body).substitute(
+            task=task, observation=observation, agent=str(agent + 1), options=", ".join(options),
+            debate=debate)
+
+
+def debate_lines(choices: dict[int, str], me: int) -> str:
+    """The debate preface of agent ``me``: "Agent j performs X." for every other agent j."""
+    return "".join(f"Agent {j + 1} performs {x}.\n" for j, x in sorted(choices.items()) if j != me)
+
+
+def parse_template(text: str, source: str) -> Template:
+    head, sep, body = text.partition("\n---\n")
+    if not sep:
+        raise UserError(f"prompt template {source} has no '---' line between its header and its body.")
+    fields: dict[str, str] = {}
+    for line in head.splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            key, colon, value = line.partition(":")
+            if not colon:
+                raise UserError(f"prompt template {source}: header line {line!r} is not 'key: value'.")
+            fields[key.strip()] = value.split("  #")[0].strip()
+    missing = {"name", "answer_cue"} - set(fields)
+    if missing:
+        raise UserError(f"prompt template {source} lacks header field(s): {', '.join(sorted(missing))}.")
+    used = {m.group(1) or m.group(2) for m in re.finditer(r"\$(?:(\w+)|\{(\w+)\})", body)}
+    unknown = used - PLACEHOLDERS
+    if unknown:
+        raise UserError(f"prompt template {source} uses unknown placeholder(s) ${', $'.join(sorted(unknown))}; "
+                        f"known: ${', $'.join(sorted(PLACEHOLDERS))}.")
+    if "observation" not in used:
+        raise UserError(f"prompt template {source} never uses $observation.")
+    try:
+        reasoning = int(fields.get("reasoning_tokens", "0"))
+        version = int(fields.get("version", "1"))
+    except ValueError as e:
+        raise UserError(f"prompt template {source}: {e}") from None
+    if reasoning == 0 and not body.rstrip("\n").endswith(fields["answer_cue"]):
+        raise UserError(f"prompt template {source}: with reasoning_tokens 0 the body must end with its "
+                        f"answer_cue {fields['answer_cue']!r}.")
+    body = body.rstrip("\n")
+    return Template(fields["name"], version, fields.get("description", ""), reasoning, fields["answer_cue"],
+                    fields.get("answer_line", fields["answer_cue"]), body,
+                    hashlib.sha256(text.encode()).hexdigest(), source)
+
+
+def load_template(name_or_path: str | Path) -> Template:
+    """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``) or a file."""
+    if str(name_or_path) in BUILTIN:
+        text = resources.files("llm4marl.pipeline.prompts").joinpath(f"{name_or_path}.txt").read_text()
+        return parse_template(text, f"builtin:{name_or_path}")
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise UserError(f"no prompt template {name_or_path!r}: not a built-in ({', '.join(BUILTIN)}) nor a file.")
+    return parse_template(path.read_text(), str(path))
+
+
+def task_for(family: str, env_kwargs: dict) -> str:
+    task = TASKS.get(family, "The agents must complete the task.")
+    return task + (LAVA_NOTE if env_kwargs.get("lava") else "")
+
+
+_ALIASES = ((r"\bpickup\b", "pick up"), (r"\bgoto\b", "go to"), (r"\btoggle\b", "open"),
+            (r"\bthe\b", " "), (r"\ban?\b", " "))
+
+
+def normalise(answer: str) -> str:
+    text = answer.lower()
+    for pattern, repl in _ALIASES:
+        text = re.sub(pattern, repl, text)
+    return " ".join(re.sub(r"[^a-z ]", " ", text).split())
+
+
+def parse_reply(reply: str, cue: str, options: tuple[str, ...]) -> str | None:
+    """The first admissible option in the ``{...}`` list of a reply, or None if there is none.
+
+    ``reply`` is what the model wrote after the prompt; if the prompt did not end with the cue (a
+    reasoning template) the list is the one after the last cue in the reply."""
+    text = reply
+    bare_cue = cue.rstrip("{").strip()
+    if bare_cue and bare_cue in text:
+        text = text.rsplit(bare_cue, 1)[1]
+    text = text.lstrip()
+    if text.startswith("{"):
+        text = text[1:]
+    inside = text.split(CLOSE, 1)[0]
+    lookup = {normalise(o): o for o in options}
+    for item in inside.split(","):
+        hit = lookup.get(normalise(item))
+        if hit is not None:
+            return hit
+    return None

@@ -1,0 +1,217 @@
+"""The LLM teacher: Pr_LLM(k | c(s)) for every agent of a joint situation, with multi-agent debate.
+
+Two ways to get the distribution over an agent's admissible options:
+
+- ``score`` (default): the exact log-likelihood of each option written after the template's answer
+  cue (``"pick up red key}"``: the closing brace ends the option), normalised over the options with a
+  softmax; optionally per token (``length_norm``) and averaged over ``order_average`` rotations of
+  the listed options (cancels the position bias of templates that list them). A template with
+  reasoning (the paper's CoT) first generates its reasoning greedily, then scores the options.
+- ``sample`` (the paper's and LLM4Teach's way): ``samples`` replies at ``temperature``; each is
+  parsed for its ``{...}`` action list and the first admissible option counts; an invalid reply is
+  asked again up to ``max_retries`` times (bounded); frequencies are the probabilities. A situation
+  with no valid reply at all falls back to uniform and is marked invalid.
+
+Debate: in round r > 1 agent i's prompt carries "Agent j performs X." for every other agent j, X being
+j's most probable option in round r - 1. Every round is kept; ``aggregate`` (last | mean) says which
+distribution the teacher is (the mean over rounds is the voting baseline debate must beat).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from llm4marl.errors import UserError
+from llm4marl.pipeline.backends import Backend
+from llm4marl.pipeline.prompt import CLOSE, Template, debate_lines, parse_reply
+
+MODES = ("score", "sample")
+AGGREGATES = ("last", "mean")
+
+
+@dataclass(frozen=True)
+class TeacherSpec:
+    """Everything that determines a label. Its hash, ``teacher_id``, keys the label store."""
+
+    model: str                   # model file name (or served model id)
+    model_sha256: str
+    prompt: str                  # template name
+    prompt_sha256: str
+    mode: str = "score"          # score | sample
+    rounds: int = 2              # debate rounds; 1 = no debate
+    length_norm: bool = False    # score: mean log-probability per token instead of the sum
+    order_average: int = 1       # score: rotations of the listed options averaged over
+    samples: int = 10            # sample: replies per (agent, round) (LLM4Teach: 10)
+    temperature: float = 1.0     # sample: sampling temperature
+    max_retries: int = 3         # sample: extra asks after an invalid reply, per sample
+    max_tokens: int = 16         # sample: tokens per reply after the prompt (plus reasoning)
+    seed: int = 0
+
+    @property
+    def teacher_id(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+    def check(self) -> None:
+        if self.mode not in MODES:
+            raise UserError(f"unknown --mode {self.mode!r}; choose score or sample.")
+        if self.rounds < 1:
+            raise UserError(f"--rounds must be at least 1, got {self.rounds}.")
+        if self.mode == "sample" and (self.samples < 1 or self.max_retries < 0):
+            raise UserError("--samples must be at least 1 and --max-retries at least 0.")
+        if self.order_average < 1:
+            raise UserError("--order-average must be at least 1.")
+
+
+@dataclass
+class Call:
+    """One LLM call, as stored in transcripts/."""
+
+    agent: int
+    round: int
+    prompt: str
+    response: str
+    option_scores: list[float] | None
+    prompt_tokens: int
+    completion_tokens: int
+    latency_s: float
+    seed: int
+    parsed: str | None = None
+
+
+@dataclass
+class AgentLabel:
+    agent: int
+    round: int
+    options: tuple[str, ...]
+    probs: list[float]
+    valid: bool = True
+
+    @property
+    def choice(self) -> str:
+        return self.options[int(np.argmax(self.probs))]
+
+
+@dataclass
+class ContextLabel:
+    context_id: str
+    labels: list[AgentLabel] = field(default_factory=list)
+    calls: list[Call] = field(default_factory=list)
+
+    @property
+    def valid(self) -> bool:
+        return all(label.valid for label in self.labels)
+
+
+def softmax(scores: np.ndarray) -> np.ndarray:
+    z = scores - scores.max()
+    p = np.exp(z)
+    return p / p.sum()
+
+
+def call_seed(seed: int, context_id: str, agent: int, round_: int, k: int) -> int:
+    """A seed per sample, independent of the order contexts are labelled in (shards, resumes)."""
+    digest = hashlib.sha256(f"{seed}:{context_id}:{agent}:{round_}:{k}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def aggregate(rounds: list[list[float]], how: str) -> list[float]:
+    """The teacher's distribution from the per-round ones: the last round, or their mean."""
+    if how == "last":
+        return list(rounds[-1])
+    if how == "mean":
+        return list(np.mean(np.asarray(rounds, dtype=np.float64), axis=0))
+    raise UserError(f"unknown --aggregate {how!r}; choose last or mean.")
+
+
+class Teacher:
+    def __init__(self, backend: Backend, template: Template, spec: TeacherSpec, task: str) -> None:
+        spec.check()
+        if spec.mode == "score" and not backend.can_score:
+            backend.score("", [])  # raises the backend's own explanation
+        self.backend, self.template, self.spec, self.task = backend, template, spec, task
+
+    def prompt(self, observation: str, agent: int, options: tuple[str, ...], debate: str) -> str:
+        return self.template.render(self.task, observation, agent, options, debate)
+
+    # -- one (agent, round) -------------------------------------------------------------------------
+    def _score(self, context_id: str, agent: int, round_: int, observation: str,
+               options: tuple[str, ...], debate: str, calls: list[Call]) -> list[float]:
+        spec, template = self.spec, self.template
+        rotations = spec.order_average if template.lists_options else 1
+        total = np.zeros(len(options))
+        for r in range(min(rotations, len(options))):
+            order = options[r:] + options[:r]
+            prompt = self.prompt(observation, agent, order, debate)
+            reasoning, n_reason, seconds = "", 0, 0.0
+            if template.reasoning_tokens:
+                gen = self.backend.generate(prompt, template.reasoning_tokens, 0.0, [0],
+                                            [template.answer_cue])[0]
+                reasoning, n_reason, seconds = gen.text, gen.completion_tokens, gen.seconds
+                prompt += reasoning + template.answer_cue if gen.stopped else \
+                    reasoning.rstrip() + "\n" + template.answer_line.replace("$agent", str(agent + 1))
+            scores = self.backend.score(prompt, [o + CLOSE for o in order])
+            values = np.asarray(scores.logprobs, dtype=np.float64)
+            if spec.length_norm:
+                values = values / np.asarray(scores.lengths, dtype=np.float64)
+            probs = softmax(values)
+            back = {o: p for o, p in zip(order, probs, strict=True)}
+            total += np.asarray([back[o] for o in options])
+            calls.append(Call(agent, round_, prompt, reasoning, [float(v) for v in scores.logprobs],
+                              scores.prompt_tokens, n_reason, seconds + scores.seconds, 0))
+        return list(total / total.sum())
+
+    def _sample(self, context_id: str, agent: int, round_: int, observation: str,
+                options: tuple[str, ...], debate: str, calls: list[Call]) -> tuple[list[float], bool]:
+        spec, template = self.spec, self.template
+        prompt = self.prompt(observation, agent, options, debate)
+        max_tokens = spec.max_tokens + template.reasoning_tokens
+        votes: Counter[str] = Counter()
+        pending = list(range(spec.samples))
+        for attempt in range(spec.max_retries + 1):
+            if not pending:
+                break
+            seeds = [call_seed(spec.seed, context_id, agent, round_, k + attempt * spec.samples) for k in pending]
+            replies = self.backend.generate(prompt, max_tokens, spec.temperature, seeds, [CLOSE, "\n\n"])
+            still = []
+            for k, seed, reply in zip(pending, seeds, replies, strict=True):
+                choice = parse_reply(reply.text, template.answer_cue, options)
+                calls.append(Call(agent, round_, prompt, reply.text, None, reply.prompt_tokens,
+                                  reply.completion_tokens, reply.seconds, seed, choice))
+                if choice is None:
+                    still.append(k)
+                else:
+                    votes[choice] += 1
+            pending = still
+        if not votes:
+            return [1.0 / len(options)] * len(options), False
+        n = sum(votes.values())
+        return [votes[o] / n for o in options], True
+
+    # -- a joint situation --------------------------------------------------------------------------
+    def label(self, context_id: str, texts: list[str], options: list[tuple[str, ...]]) -> ContextLabel:
+        """All agents, all rounds, of one joint situation."""
+        out = ContextLabel(context_id)
+        previous: dict[int, str] = {}
+        for round_ in range(1, self.spec.rounds + 1):
+            current: dict[int, str] = {}
+            for agent, (text, opts) in enumerate(zip(texts, options, strict=True)):
+                debate = debate_lines(previous, agent) if round_ > 1 else ""
+                if self.spec.mode == "score":
+                    probs, valid = self._score(context_id, agent, round_, text, opts, debate, out.calls), True
+                else:
+                    probs, valid = self._sample(context_id, agent, round_, text, opts, debate, out.calls)
+                label = AgentLabel(agent, round_, opts, probs, valid)
+                out.labels.append(label)
+                current[agent] = label.choice
+            previous = current
+        return out
+
+
+def spec_dict(spec: TeacherSpec) -> dict[str, Any]:
+    return {**asdict(spec), "teacher_id": spec.teacher_id}
