@@ -7,7 +7,9 @@
 from __future__ import annotations
 
 import functools
+import io
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -138,6 +140,134 @@ def collect(
         f"{result.agent_steps_per_second:,.0f}/s) of run {result.run} to {result.out}{skipped}; "
         f"the dataset holds {counts['episodes']} episodes, {counts['observation_rows']:,} rows."
     )
+
+
+@app.command(epilog="""Examples:
+
+  llm4marl label data/rbd                                  (embedded Gemma 3 270M, score mode, 2 debate rounds)
+
+  llm4marl label data/rbd --model ~/models/qwen2.5-7b-q4_k_m.gguf --rounds 3
+
+  llm4marl label data/rbd --mode sample --samples 10 --backend openai --base-url http://127.0.0.1:8000
+
+  llm4marl label data/rbd --shard 0/4        (on four machines: 0/4 .. 3/4, same dataset)
+""")
+@_user_errors
+def label(
+    data: Annotated[Path, typer.Argument(help="Dataset directory (from `llm4marl collect`).")],
+    model: Annotated[Path | None, typer.Option(help="A GGUF file; default: the embedded Gemma 3 270M.")] = None,
+    backend: Annotated[str, typer.Option(help="llama (in-process) | openai (an OpenAI-compatible server).")] = "llama",
+    base_url: Annotated[str | None, typer.Option(help="openai: the server, e.g. http://127.0.0.1:8000")] = None,
+    model_name: Annotated[str | None, typer.Option(help="openai: the served model id.")] = None,
+    prompt: Annotated[str, typer.Option(help="Template: kshot | zeroshot | options | cot, or a file.")] = "kshot",
+    mode: Annotated[str, typer.Option(help="score (exact option likelihoods) | sample (parse N replies).")] = "score",
+    rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
+    aggregate: Annotated[str, typer.Option(help="Teacher = last round | mean over rounds.")] = "last",
+    length_norm: Annotated[bool, typer.Option("--length-norm/--no-length-norm",
+                                              help="score: per-token likelihood.")] = False,
+    order_average: Annotated[int, typer.Option(help="score: rotations of listed options averaged.")] = 1,
+    samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
+    temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,
+    max_retries: Annotated[int, typer.Option(help="sample: extra asks after an invalid reply.")] = 3,
+    seed: SeedOpt = 0,
+    shard: Annotated[str, typer.Option(help="i/n: label only shard i of n.")] = "0/1",
+    n_ctx: Annotated[int, typer.Option(help="Context window in tokens.")] = 2048,
+    threads: Annotated[int | None, typer.Option(help="llama.cpp threads (default: all cores).")] = None,
+    limit: Annotated[int | None, typer.Option(help="Label at most this many contexts.")] = None,
+) -> None:
+    """Ask the LLM what each agent should do in every distinct situation (stage two).
+
+    Only situations not yet labelled by the same teacher are asked: a rerun makes no LLM call, and
+    an interrupted run resumes. Debate transcripts land in transcripts/; query them with
+    `llm4marl sql`.
+    """
+    from llm4marl.pipeline.label import LabelConfig, parse_shard
+    from llm4marl.pipeline.label import label as run_label
+
+    config = LabelConfig(data=data, model=model, backend=backend, base_url=base_url, model_name=model_name,
+                         prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
+                         order_average=order_average, samples=samples, temperature=temperature,
+                         max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
+                         threads=threads, limit=limit)
+    progress = Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),
+                        TextColumn("{task.fields[calls]}"), TimeElapsedColumn(), console=err_console)
+    with progress:
+        task = progress.add_task("label", total=None, calls="")
+
+        def on_progress(done: int, total: int, calls: int) -> None:
+            progress.update(task, completed=done, total=total, calls=f"{calls} LLM calls")
+
+        try:
+            result = run_label(config, on_progress=on_progress)
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print(f"[yellow]interrupted:[/] whole batches are kept in {data}; rerun to resume.")
+            raise typer.Exit(130) from None
+    invalid = f", {result.invalid} with no valid reply (uniform)" if result.invalid else ""
+    console.print(
+        f"[green]teacher {result.teacher_id}[/]: labelled {result.contexts_labelled} contexts with "
+        f"{result.llm_calls} LLM calls in {result.seconds:.1f}s{invalid}; {result.contexts_done_before} were "
+        f"already labelled; {result.contexts_total} in this shard.")
+
+
+@app.command(epilog="""Examples:
+
+  llm4marl sql data/rbd                                         (lists the views and their columns)
+
+  llm4marl sql data/rbd "select * from debate where changed"
+
+  llm4marl sql data/rbd "select choice, count(*) from labels group by all" --format csv
+""")
+@_user_errors
+def sql(
+    data: Annotated[Path, typer.Argument(help="Dataset directory.")],
+    query: Annotated[str | None, typer.Argument(
+        help="SQL over the views observations, labels, transcripts, debate.")] = None,
+    format: Annotated[str, typer.Option("--format", "-f", help="table | csv | json")] = "table",
+    max_rows: Annotated[int, typer.Option(help="table: rows shown at most.")] = 50,
+) -> None:
+    """Query a dataset with DuckDB (views: observations, labels, transcripts, debate)."""
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.datasets.views import connect, describe_views
+    from llm4marl.datasets.views import query as run_query
+
+    if format not in ("table", "csv", "json"):
+        raise UserError(f"unknown --format {format!r}; choose table, csv or json.")
+    dataset = Dataset.open(data)
+    if query is None:
+        table = Table(title=f"views of {data}", box=None, header_style="bold")
+        table.add_column("view")
+        table.add_column("columns", overflow="fold")
+        for name, cols in describe_views(connect(dataset)):
+            table.add_row(name, cols)
+        console.print(table)
+        return
+    result = run_query(dataset, query)
+    if format == "csv":
+        import pyarrow.csv as pacsv
+
+        sink = io.BytesIO()
+        pacsv.write_csv(result, sink)
+        sys.stdout.write(sink.getvalue().decode())
+    elif format == "json":
+        sys.stdout.write(json.dumps(result.to_pylist(), default=str) + "\n")
+    else:
+        table = Table(box=None, header_style="bold")
+        for name in result.column_names:
+            table.add_column(name, overflow="fold")
+        for row in result.slice(0, max_rows).to_pylist():
+            table.add_row(*(_cell(v) for v in row.values()))
+        console.print(table)
+        if result.num_rows > max_rows:
+            console.print(f"[dim]{result.num_rows - max_rows} more rows (--max-rows, or --format csv)[/]")
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    if isinstance(value, list):
+        return "[" + ", ".join(_cell(v) for v in value) + "]"
+    return "" if value is None else str(value)
 
 
 def main() -> None:

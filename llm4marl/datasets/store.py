@@ -15,8 +15,8 @@ import json
 import os
 import socket
 import tempfile
-from datetime import UTC, datetime
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,6 @@ from llm4marl.datasets.format import (
     TMP_SUFFIX,
 )
 from llm4marl.errors import UserError
-
 
 LOCK = ".lock"
 
@@ -61,7 +60,7 @@ def _tmp_prefix(path: Path) -> str:
 def _remove_orphan_tmp(root: Path) -> None:
     host = socket.gethostname()
     for tmp in [*root.glob(f".*{TMP_SUFFIX}"), *(p for t in TABLES for p in (root / t).glob(f".*{TMP_SUFFIX}"))]:
-        head, pid, _random, _suffix = ([*tmp.name.rsplit(".", 3)] + ["", "", ""])[:4]
+        head, pid, _random, _suffix = [*tmp.name.rsplit(".", 3), "", "", ""][:4]
         if not pid.isdigit() or not head.endswith(f".{host}") or _alive(int(pid)):
             continue
         with contextlib.suppress(OSError):

@@ -1,0 +1,312 @@
+"""Stage two, ``label``: teacher distributions for the distinct situations of a dataset.
+
+Only distinct joint situations (``context_id``) are asked about, and only those not yet labelled by
+the same teacher (model, template, mode, rounds and every other setting: ``TeacherSpec``), so a
+rerun makes no LLM call. Work is written in batches of whole situations, transcripts first and
+then labels under the same part name; a situation counts as labelled when its labels part exists,
+and a transcripts part whose labels part never landed (a kill in between) is removed and redone.
+``shard = (i, n)`` labels only the situations whose id is ``i`` modulo ``n``: workers on several
+machines fill disjoint parts of one dataset.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import duckdb
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from llm4marl.datasets.format import LABEL_PART, LABEL_PART_RE, LABEL_SCHEMA, LABELS, TRANSCRIPT_SCHEMA, TRANSCRIPTS
+from llm4marl.datasets.store import Dataset, now_iso
+from llm4marl.envs import resolve
+from llm4marl.errors import UserError
+from llm4marl.pipeline.backends import (
+    DEFAULT_N_CTX,
+    Backend,
+    LlamaCppBackend,
+    OpenAIBackend,
+    check_gguf,
+    default_model_path,
+    embedded_sha256,
+    file_sha256,
+)
+from llm4marl.pipeline.prompt import Template, load_template, task_for
+from llm4marl.pipeline.teacher import AGGREGATES, ContextLabel, Teacher, TeacherSpec, aggregate, spec_dict
+
+BACKENDS = ("llama", "openai")
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Settings of one ``label`` run; the teacher's own settings are those of :class:`TeacherSpec`."""
+
+    data: Path
+    model: Path | None = None        # a GGUF file; None: the embedded Gemma 3 270M
+    backend: str = "llama"           # llama (in-process) | openai (an OpenAI-compatible server)
+    base_url: str | None = None      # openai: the server, e.g. http://127.0.0.1:8000
+    model_name: str | None = None    # openai: the served model id (default: the server's first)
+    prompt: str = "kshot"            # a built-in template name or a template file
+    mode: str = "score"              # score | sample
+    rounds: int = 2                  # debate rounds (1: no debate)
+    aggregate: str = "last"          # the teacher training reads: last round | mean over rounds
+    length_norm: bool = False
+    order_average: int = 1
+    samples: int = 10
+    temperature: float = 1.0
+    max_retries: int = 3
+    max_tokens: int = 16
+    seed: int = 0
+    shard: tuple[int, int] = (0, 1)  # (i, n): label the contexts whose id is i modulo n
+    batch_contexts: int = 8          # contexts per written part (the most a kill can cost)
+    n_ctx: int = DEFAULT_N_CTX
+    threads: int | None = None       # llama.cpp threads (default: all cores)
+    limit: int | None = None         # label at most this many contexts (smoke runs)
+
+
+@dataclass
+class LabelResult:
+    teacher_id: str
+    contexts_total: int      # distinct contexts in this shard
+    contexts_done_before: int
+    contexts_labelled: int   # by this run
+    invalid: int             # contexts with no valid reply (sample mode), labelled uniform
+    llm_calls: int
+    seconds: float
+    manifest: dict[str, Any]
+
+
+def _check(config: LabelConfig) -> None:
+    i, n = config.shard
+    if n < 1 or not 0 <= i < n:
+        raise UserError(f"--shard must be i/n with 0 <= i < n, got {i}/{n}.")
+    if config.backend not in BACKENDS:
+        raise UserError(f"unknown --backend {config.backend!r}; choose llama or openai.")
+    if config.backend == "openai" and not config.base_url:
+        raise UserError("--backend openai needs --base-url (e.g. http://127.0.0.1:8000).")
+    if config.aggregate not in AGGREGATES:
+        raise UserError(f"unknown --aggregate {config.aggregate!r}; choose last or mean.")
+    if config.batch_contexts < 1:
+        raise UserError("batch_contexts must be at least 1.")
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise UserError(f"--shard takes i/n (e.g. 0/4), got {text!r}.") from None
+    return i, n
+
+
+def distinct_contexts(dataset: Dataset) -> dict[str, tuple[list[str], list[tuple[str, ...]]]]:
+    """context_id -> (texts, options) per agent, over all observation parts."""
+    if not dataset.part_paths("observations"):
+        raise UserError(f"{dataset.root} has no observations yet: run `llm4marl collect --out {dataset.root}`.")
+    try:
+        rows = duckdb.sql(f"""
+            select context_id, agent, any_value(text), any_value(options)
+            from read_parquet('{dataset.glob("observations")}')
+            group by context_id, agent order by context_id, agent""").fetchall()
+    except duckdb.Error as e:
+        raise UserError(f"cannot read the observation parts of {dataset.root}: {e}") from None
+    out: dict[str, tuple[list[str], list[tuple[str, ...]]]] = {}
+    for cid, _agent, text, options in rows:
+        texts, opts = out.setdefault(cid, ([], []))
+        texts.append(text)
+        opts.append(tuple(options))
+    return out
+
+
+def in_shard(context_id: str, shard: tuple[int, int]) -> bool:
+    return int(context_id, 16) % shard[1] == shard[0]
+
+
+def labelled_contexts(dataset: Dataset, teacher_id: str) -> set[str]:
+    done: set[str] = set()
+    for path in dataset.part_paths(LABELS):
+        m = LABEL_PART_RE.match(path.name)
+        if m and m["teacher"] == teacher_id:
+            done.update(pq.read_table(path, columns=["context_id"]).column(0).to_pylist())
+    return done
+
+
+def _remove_orphan_transcripts(dataset: Dataset, teacher_id: str) -> int:
+    labels = {p.name for p in dataset.part_paths(LABELS)}
+    removed = 0
+    for path in dataset.part_paths(TRANSCRIPTS):
+        m = LABEL_PART_RE.match(path.name)
+        if m and m["teacher"] == teacher_id and path.name not in labels:
+            dataset.remove_part(TRANSCRIPTS, path.name)
+            removed += 1
+    return removed
+
+
+def _model_identity(config: LabelConfig) -> tuple[str, str, Path | None]:
+    """(name, sha256, path) of the in-process model, without loading it."""
+    if config.model is None:
+        path = default_model_path()
+        return path.name, embedded_sha256() or file_sha256(path), None
+    path = Path(config.model)
+    check_gguf(path)
+    return path.name, file_sha256(path), path
+
+
+def make_spec(config: LabelConfig, template: Template, model: str, model_sha256: str) -> TeacherSpec:
+    spec = TeacherSpec(model=model, model_sha256=model_sha256, prompt=template.name,
+                       prompt_sha256=template.sha256, mode=config.mode, rounds=config.rounds,
+                       length_norm=config.length_norm, order_average=config.order_average,
+                       samples=config.samples, temperature=config.temperature, max_retries=config.max_retries,
+                       max_tokens=config.max_tokens, seed=config.seed)
+    spec.check()
+    return spec
+
+
+def _tables(result: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec) -> tuple[pa.Table, pa.Table]:
+    created = now_iso()
+    tid = spec.teacher_id
+    labels: dict[str, list] = {f.name: [] for f in LABEL_SCHEMA}
+    calls: dict[str, list] = {f.name: [] for f in TRANSCRIPT_SCHEMA}
+    for ctx in result:
+        for lab in ctx.labels:
+            for key, value in (("context_id", ctx.context_id), ("agent", lab.agent), ("round", lab.round),
+                               ("options", list(lab.options)), ("probs", [float(p) for p in lab.probs]),
+                               ("choice", lab.choice), ("valid", lab.valid),
+                               ("text", texts[ctx.context_id][lab.agent]), ("mode", spec.mode),
+                               ("teacher_id", tid), ("model", spec.model), ("model_sha256", spec.model_sha256),
+                               ("prompt_sha256", spec.prompt_sha256), ("created_at", created)):
+                labels[key].append(value)
+        for k, call in enumerate(ctx.calls):
+            for key, value in (("call_id", f"{tid}-{ctx.context_id}-{k}"), ("context_id", ctx.context_id),
+                               ("agent", call.agent), ("round", call.round), ("prompt", call.prompt),
+                               ("response", call.response), ("option_scores", call.option_scores),
+                               ("parsed", call.parsed), ("prompt_tokens", call.prompt_tokens),
+                               ("completion_tokens", call.completion_tokens), ("latency_s", call.latency_s),
+                               ("seed", call.seed), ("teacher_id", tid)):
+                calls[key].append(value)
+    return (pa.Table.from_pydict(labels, schema=LABEL_SCHEMA),
+            pa.Table.from_pydict(calls, schema=TRANSCRIPT_SCHEMA))
+
+
+def label(
+    config: LabelConfig,
+    on_progress: Callable[[int, int, int], None] | None = None,
+    backend: Backend | None = None,
+) -> LabelResult:
+    """Run stage two. ``on_progress(done, total, llm_calls)`` after each context; ``backend``
+    overrides the one the config names (tests, a model already loaded)."""
+    _check(config)
+    started = time.perf_counter()
+    dataset = Dataset.open(config.data)
+    spec_env = resolve(dataset.manifest["env"]["id"])
+    task = task_for(spec_env.family, dataset.manifest["env"]["kwargs"])
+    template = load_template(config.prompt)
+    if config.mode == "score" and config.backend == "openai":
+        raise UserError("score mode needs the in-process backend: OpenAI-compatible servers return no "
+                        "prompt log-probabilities; use --mode sample with --backend openai.")
+    if backend is None and config.backend == "openai":
+        backend = OpenAIBackend(config.base_url or "", config.model_name, n_ctx=config.n_ctx)
+    if backend is not None:
+        model, model_sha, model_path = backend.name, backend.sha256, None
+    else:
+        model, model_sha, model_path = _model_identity(config)
+    spec = make_spec(config, template, model, model_sha)
+    tid = spec.teacher_id
+
+    contexts = {cid: v for cid, v in distinct_contexts(dataset).items() if in_shard(cid, config.shard)}
+    _remove_orphan_transcripts(dataset, tid)
+    done = labelled_contexts(dataset, tid) & set(contexts)
+    todo = [cid for cid in sorted(contexts) if cid not in done]
+    if config.limit is not None:
+        todo = todo[: max(0, config.limit - len(done))]
+    with dataset.locked() as manifest:
+        teachers = manifest.setdefault("teachers", {})
+        entry = teachers.setdefault(tid, {**spec_dict(spec), "prompt_source": template.source,
+                                          "created_at": now_iso()})
+        entry["aggregate"] = config.aggregate
+    calls = labelled = invalid = 0
+    if todo:
+        if backend is None:
+            backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
+        teacher = Teacher(backend, template, spec, task)
+        _check_prompt_lengths(teacher, contexts, todo, spec)
+        batch: list[ContextLabel] = []
+        texts = {cid: contexts[cid][0] for cid in todo}
+
+        def flush() -> None:
+            nonlocal batch
+            if not batch:
+                return
+            label_table, call_table = _tables(batch, texts, spec)
+            name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
+            dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
+            dataset.write_part(LABELS, name, label_table, {
+                "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
+                "invalid_contexts": sum(not c.valid for c in batch)})
+            batch = []
+
+        for count, cid in enumerate(todo, start=1):
+            ctx_texts, ctx_options = contexts[cid]
+            result = teacher.label(cid, ctx_texts, ctx_options)
+            batch.append(result)
+            calls += len(result.calls)
+            labelled += 1
+            invalid += not result.valid
+            if len(batch) >= config.batch_contexts:
+                flush()
+            if on_progress is not None:
+                on_progress(count, len(todo), calls)
+        flush()
+    return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls,
+                       time.perf_counter() - started, dataset.manifest)
+
+
+def _check_prompt_lengths(teacher: Teacher, contexts: dict, todo: list[str], spec: TeacherSpec) -> None:
+    """Fail before any work if the longest prompt cannot fit the context window."""
+    longest = max(((cid, a) for cid in todo for a in range(len(contexts[cid][0]))),
+                  key=lambda ca: len(contexts[ca[0]][0][ca[1]]) + len(", ".join(contexts[ca[0]][1][ca[1]])))
+    cid, agent = longest
+    texts, options = contexts[cid]
+    debate = "".join(f"Agent {j + 1} performs {max(options[j], key=len)}.\n" for j in range(len(texts)) if j != agent)
+    prompt = teacher.prompt(texts[agent], agent, options[agent], debate if spec.rounds > 1 else "")
+    extra = max(len(o) for o in options[agent]) // 2 + 4 + teacher.template.reasoning_tokens + \
+        (spec.max_tokens if spec.mode == "sample" else 0)
+    n = teacher.backend.count_tokens(prompt) + extra
+    if n > teacher.backend.n_ctx:
+        raise UserError(f"the longest prompt (context {cid}, agent {agent + 1}) needs about {n} tokens, more than "
+                        f"the model's context window of {teacher.backend.n_ctx}; raise --n-ctx or use a "
+                        "shorter --prompt template.")
+
+
+def teacher_distributions(dataset: Dataset, teacher_id: str | None = None,
+                          how: str | None = None) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
+    """(context_id, agent) -> (options, probabilities) of one teacher, aggregated over debate
+    rounds (``how``: last | mean; default: what the label run chose). With one teacher in the
+    dataset ``teacher_id`` may be omitted."""
+    teachers = dataset.manifest.get("teachers", {})
+    if teacher_id is None:
+        if len(teachers) != 1:
+            raise UserError(f"{dataset.root} has {len(teachers)} teachers ({', '.join(teachers) or 'none'}); "
+                            "name one (--teacher-id).")
+        teacher_id = next(iter(teachers))
+    if teacher_id not in teachers:
+        raise UserError(f"{dataset.root} has no teacher {teacher_id}; it has: {', '.join(teachers) or 'none'}.")
+    how = how or teachers[teacher_id].get("aggregate", "last")
+    rounds: dict[tuple[str, int], dict[int, tuple[tuple[str, ...], list[float]]]] = {}
+    for path in dataset.part_paths(LABELS):
+        m = LABEL_PART_RE.match(path.name)
+        if not (m and m["teacher"] == teacher_id):
+            continue
+        table = pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs"]).to_pylist()
+        for row in table:
+            rounds.setdefault((row["context_id"], row["agent"]), {})[row["round"]] = (
+                tuple(row["options"]), row["probs"])
+    out = {}
+    for key, per_round in rounds.items():
+        ordered = [per_round[r] for r in sorted(per_round)]
+        out[key] = (ordered[0][0], aggregate([p for _, p in ordered], how))
+    return out
