@@ -150,7 +150,6 @@ class LlamaCppBackend:
         known = embedded_sha256() if model_path is None else None
         self.sha256 = known or file_sha256(path)
         self.n_threads = n_threads or max(1, os.cpu_count() or 1)  # llama's default is cores // 2
-        self.n_batch = n_batch
         try:
             with _no_extra_buffer_types(), suppress_stdout_stderr(disable=False):
                 self.llm = Llama(model_path=str(path), n_ctx=n_ctx, n_batch=n_batch, n_ubatch=n_batch,
@@ -158,9 +157,10 @@ class LlamaCppBackend:
         except (ValueError, RuntimeError) as e:
             raise UserError(f"llama.cpp could not load {path}: {e}") from None
         self.n_ctx = self.llm.n_ctx()
+        self.n_batch = min(n_batch, self.llm.n_batch)  # Llama caps n_batch at the requested n_ctx
         self.n_vocab = self.llm.n_vocab()
         self._llama_cpp = llama_cpp
-        self._batch = LlamaBatch(n_tokens=n_batch, embd=0, n_seq_max=1, verbose=False)
+        self._batch = LlamaBatch(n_tokens=self.n_batch, embd=0, n_seq_max=1, verbose=False)
 
     # -- tokens -----------------------------------------------------------------------------------
     def tokenize(self, text: str) -> list[int]:

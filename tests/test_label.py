@@ -1,0 +1,226 @@
+"""Stage two with the real embedded model (Gemma 3 270M through llama.cpp) on small data."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pytest
+
+from llm4marl.datasets.format import MANIFEST
+from llm4marl.datasets.store import Dataset
+from llm4marl.errors import UserError
+from llm4marl.pipeline.backends import LlamaCppBackend, default_model_path
+from llm4marl.pipeline.collect import CollectConfig, collect
+from llm4marl.pipeline.label import LabelConfig, distinct_contexts, label, teacher_distributions
+from llm4marl.pipeline.prompt import load_template, task_for
+
+
+@pytest.fixture(scope="session")
+def llm() -> LlamaCppBackend:
+    return LlamaCppBackend()
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> Path:
+    """RedBlueDoors-6x6, two oracle episodes: a handful of distinct contexts."""
+    out = tmp_path_factory.mktemp("tiny") / "rbd"
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=2, policy="oracle", seed=3))
+    return out
+
+
+def _copy(src: Path, tmp_path: Path, name: str = "d") -> Path:
+    dst = tmp_path / name
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _labels(data: Path) -> list[tuple]:
+    return duckdb.sql(f"""select context_id, agent, round, options, probs, choice from '{data}/labels/*.parquet'
+                          order by context_id, agent, round""").fetchall()
+
+
+def test_score_equals_a_naive_evaluation(llm):
+    template = load_template("kshot")
+    options = ("explore", "go to red door", "open red door", "wait")
+    prompt = template.render(task_for("redbluedoors", {}), "You are agent 1. Agent 1 sees a closed red door and "
+                             "agent 2, and holds nothing.", 0, options)
+    scores = llm.score(prompt, [o + "}" for o in options])
+    naive = [llm.naive_score(prompt, o + "}") for o in options]
+    assert np.max(np.abs(np.array(scores.logprobs) - np.array(naive))) < 1e-3
+    assert scores.evaluated_tokens < scores.prompt_tokens + sum(scores.lengths)  # the prefix was shared
+    again = llm.score(prompt, [o + "}" for o in options])
+    assert again.logprobs == scores.logprobs  # nothing depends on what was evaluated before
+
+
+def test_label_a_small_dataset(tiny, tmp_path, llm):
+    data = _copy(tiny, tmp_path)
+    result = label(LabelConfig(data=data, rounds=2), backend=llm)
+    contexts = distinct_contexts(Dataset.open(data))
+    assert result.contexts_labelled == len(contexts) == result.contexts_total
+    rows = _labels(data)
+    assert len(rows) == sum(len(texts) for texts, _ in contexts.values()) * 2
+    for cid, agent, round_, options, probs, choice in rows:
+        assert tuple(options) == contexts[cid][1][agent]  # only admissible options get mass
+        assert abs(sum(probs) - 1) < 1e-6 and min(probs) >= 0
+        assert choice == options[int(np.argmax(probs))] and round_ in (1, 2)
+    calls = duckdb.sql(f"select count(*), min(prompt_tokens) from '{data}/transcripts/*.parquet'").fetchall()[0]
+    assert calls[0] == result.llm_calls == len(rows) and calls[1] > 50
+    # round 2 prompts carry the other agent's round-1 choice
+    debate = duckdb.sql(f"""select prompt from '{data}/transcripts/*.parquet' where round = 2 and agent = 0
+                            limit 1""").fetchall()[0][0]
+    assert "Agent 2 performs " in debate
+    manifest = json.loads((data / MANIFEST).read_text())
+    (teacher,) = manifest["teachers"].values()
+    assert teacher["prompt_sha256"] == load_template("kshot").sha256 and teacher["rounds"] == 2
+    assert manifest["counts"]["labels_per_teacher"][result.teacher_id]["contexts"] == len(contexts)
+    # a rerun asks nothing
+    again = label(LabelConfig(data=data, rounds=2), backend=llm)
+    assert again.llm_calls == 0 and again.contexts_labelled == 0 and again.contexts_done_before == len(contexts)
+    # the same seed gives the same labels, in another copy
+    other = _copy(tiny, tmp_path, "e")
+    label(LabelConfig(data=other, rounds=2), backend=llm)
+    assert _labels(other) == rows
+    # the teacher the trainer reads: the last round by default, or the mean
+    dataset = Dataset.open(data)
+    last, mean = teacher_distributions(dataset), teacher_distributions(dataset, how="mean")
+    cid, agent = next(iter(last))
+    r1, r2 = [r[4] for r in rows if r[0] == cid and r[1] == agent]
+    assert last[(cid, agent)][1] == pytest.approx(r2) and mean[(cid, agent)][1] == pytest.approx(
+        (np.array(r1) + np.array(r2)) / 2)
+
+
+def test_sample_mode_is_seeded(tiny, tmp_path, llm):
+    runs = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        data = _copy(tiny, tmp_path, name)
+        result = label(LabelConfig(data=data, mode="sample", samples=3, rounds=1, seed=seed, limit=2), backend=llm)
+        assert result.contexts_labelled == 2
+        runs.append(_labels(data))
+        for *_, options, probs, _choice in runs[-1]:
+            assert abs(sum(probs) - 1) < 1e-6
+            assert all(abs(p * 3 - round(p * 3)) < 1e-9 for p in probs) or probs == [1 / len(options)] * len(options)
+    assert runs[0] == runs[1]
+    replies = duckdb.sql(f"select count(*), count(parsed) from '{tmp_path}/a/transcripts/*.parquet'").fetchall()[0]
+    assert replies[0] >= 2 * 2 * 3  # at least samples x agents x contexts calls, more with retries
+
+
+def test_shards_are_disjoint_and_complete(tiny, tmp_path, llm):
+    data = _copy(tiny, tmp_path)
+    first = label(LabelConfig(data=data, rounds=1, shard=(0, 2)), backend=llm)
+    second = label(LabelConfig(data=data, rounds=1, shard=(1, 2)), backend=llm)
+    assert first.teacher_id == second.teacher_id
+    every = set(distinct_contexts(Dataset.open(data)))
+    ids = duckdb.sql(f"select context_id, count(*) from '{data}/labels/*.parquet' group by 1").fetchall()
+    assert {c for c, _ in ids} == every and first.contexts_total + second.contexts_total == len(every)
+    assert first.contexts_total > 0 and second.contexts_total > 0
+    counts = {n for _, n in ids}
+    assert len(counts) <= 2  # one row per agent: 1 or 2 agents, never a duplicate batch
+
+
+_CHILD = """
+import sys
+from pathlib import Path
+from llm4marl.pipeline.label import LabelConfig, label
+label(LabelConfig(data=Path(sys.argv[1]), rounds=1, batch_contexts=1))
+"""
+
+
+def test_kill_during_label_then_resume(tmp_path, llm):
+    data = tmp_path / "d"
+    collect(CollectConfig(env="LockedHallway-2Rooms", out=data, episodes=4, policy="skills", seed=1))
+    total = len(distinct_contexts(Dataset.open(data)))
+    assert total >= 6
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(data)], stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((data / "labels").glob("part-*.parquet"))) < 2:
+        time.sleep(0.1)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait(timeout=30)
+    done = len(duckdb.sql(f"select distinct context_id from '{data}/labels/*.parquet'").fetchall())
+    assert 0 < done < total
+    result = label(LabelConfig(data=data, rounds=1, batch_contexts=1), backend=llm)
+    assert result.contexts_done_before == done and result.contexts_labelled == total - done
+    n, distinct = duckdb.sql(f"""select count(*), count(distinct (context_id, agent, round))
+                                 from '{data}/labels/*.parquet'""").fetchall()[0]
+    assert n == distinct
+    assert len(duckdb.sql(f"select distinct context_id from '{data}/labels/*.parquet'").fetchall()) == total
+    # every transcript belongs to a landed label batch
+    labels = {p.name for p in (data / "labels").glob("part-*.parquet")}
+    assert {p.name for p in (data / "transcripts").glob("part-*.parquet")} <= labels
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server():
+    """A real llama-cpp-python server with the embedded model on loopback (n_ubatch 1: the server
+    cannot be told to skip the AMX kernels that crash on these CPUs, see NOTES.md)."""
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "llama_cpp.server", "--model", str(default_model_path()),
+                             "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "2048", "--n_ubatch", "1",
+                             "--n_threads", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+        except OSError:
+            time.sleep(0.3)
+    yield url
+    proc.terminate()
+    proc.wait(timeout=20)
+
+
+def test_http_backend_against_a_real_server(tiny, tmp_path, server):
+    data = _copy(tiny, tmp_path)
+    result = label(LabelConfig(data=data, backend="openai", base_url=server, mode="sample", samples=2,
+                               rounds=1, limit=2, max_retries=1))
+    assert result.contexts_labelled == 2 and result.llm_calls >= 2 * 2
+    for *_, probs, _ in _labels(data):
+        assert abs(sum(probs) - 1) < 1e-6
+    teacher = next(iter(Dataset.open(data).manifest["teachers"].values()))
+    assert teacher["model"].endswith(".gguf") and teacher["mode"] == "sample"
+    with pytest.raises(UserError, match="score mode needs the in-process backend"):
+        label(LabelConfig(data=data, backend="openai", base_url=server, mode="score"))
+
+
+def test_bad_inputs_are_clear_errors(tiny, tmp_path, llm):
+    with pytest.raises(UserError, match="no dataset at"):
+        label(LabelConfig(data=tmp_path / "missing"))
+    with pytest.raises(UserError, match="model file .* does not exist"):
+        label(LabelConfig(data=_copy(tiny, tmp_path, "a"), model=tmp_path / "nope.gguf"))
+    fake = tmp_path / "fake.gguf"
+    fake.write_bytes(b"PK\x03\x04 not a model")
+    with pytest.raises(UserError, match="is not a GGUF model"):
+        label(LabelConfig(data=_copy(tiny, tmp_path, "b"), model=fake))
+    long = tmp_path / "long.txt"
+    long.write_text("name: long\nanswer_cue: Action: {\n---\n" + "$task\n" * 200 + "$observation\nAction: {")
+    with pytest.raises(UserError, match="more than the model's context window of 512"):
+        label(LabelConfig(data=_copy(tiny, tmp_path, "c"), prompt=str(long), n_ctx=512))
+    with pytest.raises(UserError, match="--shard must be i/n"):
+        label(LabelConfig(data=tiny, shard=(2, 2)))
+    other = _copy(tiny, tmp_path, "v")
+    manifest = json.loads((other / MANIFEST).read_text())
+    (other / MANIFEST).write_text(json.dumps({**manifest, "schema_version": 2}))
+    with pytest.raises(UserError, match="schema version 2"):
+        label(LabelConfig(data=other))
+    corrupt = _copy(tiny, tmp_path, "x")
+    bad_part = corrupt / "observations" / "part-skills-s9-e000000-000001.parquet"
+    bad_part.write_bytes(b"garbage")
+    with pytest.raises(UserError, match=f"part {bad_part} is corrupt"):
+        label(LabelConfig(data=corrupt))

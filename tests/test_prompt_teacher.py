@@ -1,0 +1,74 @@
+"""Templates, reply parsing, debate lines and the teacher's arithmetic (no model needed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from llm4marl.errors import UserError
+from llm4marl.pipeline.prompt import BUILTIN, debate_lines, load_template, parse_reply, parse_template, task_for
+from llm4marl.pipeline.teacher import TeacherSpec, aggregate, call_seed, softmax
+
+OPTS = ("explore", "go to red door", "open red door", "pick up blue key", "wait")
+
+
+@pytest.mark.parametrize("name", BUILTIN)
+def test_builtin_templates_render(name):
+    template = load_template(name)
+    text = template.render(task_for("redbluedoors", {}), "You are agent 2. Agent 2 sees a closed red door, "
+                           "and holds nothing.", 1, OPTS, debate_lines({0: "open red door"}, 1))
+    assert "Agent 1 performs open red door.\n" in text
+    assert "You are agent 2. Agent 2 sees a closed red door" in text and "$" not in text
+    assert len(template.sha256) == 64
+    if template.reasoning_tokens == 0:
+        assert text.endswith(template.answer_cue)
+    plain = template.render("T", "obs", 0, OPTS)
+    assert "\n\n\n" not in plain and "performs" not in plain  # an empty debate leaves no gap
+
+
+def test_template_files_are_checked(tmp_path):
+    bad = tmp_path / "t.txt"
+    bad.write_text("name: x\nanswer_cue: A: {\n---\n$task $nope\nA: {")
+    with pytest.raises(UserError, match=r"unknown placeholder\(s\) \$nope"):
+        load_template(bad)
+    bad.write_text("name: x\nanswer_cue: A: {\n---\n$observation\nB:")
+    with pytest.raises(UserError, match="must end with its answer_cue"):
+        load_template(bad)
+    with pytest.raises(UserError, match="no prompt template 'missing.txt'"):
+        load_template("missing.txt")
+    good = tmp_path / "g.txt"
+    good.write_text("name: mine\nanswer_cue: Do: {\n---\n$task\n$observation\n$debate\nDo: {")
+    template = load_template(good)
+    assert template.name == "mine" and template.source == str(good)
+    assert parse_template(good.read_text(), "x").sha256 == template.sha256
+
+
+def test_parse_reply_reads_the_first_admissible_option():
+    cue = "Action: {"
+    assert parse_reply("open red door}", cue, OPTS) == "open red door"
+    assert parse_reply(" Go to the Red Door, pick up blue key}", cue, OPTS) == "go to red door"
+    assert parse_reply("fly away, pickup blue key}", cue, OPTS) == "pick up blue key"
+    assert parse_reply("toggle red door}", cue, OPTS) == "open red door"
+    assert parse_reply("dance}", cue, OPTS) is None
+    assert parse_reply("", cue, OPTS) is None
+    cot = "agent 1 sees a key.\n- What agent 1 should do: go.\n- Agent 1 Actions: {pick up blue key, explore}"
+    assert parse_reply(cot, "Actions: {", OPTS) == "pick up blue key"
+
+
+def test_softmax_and_aggregate():
+    p = softmax(np.array([0.0, np.log(3.0)]))
+    assert p == pytest.approx([0.25, 0.75])
+    rounds = [[0.2, 0.8], [0.6, 0.4]]
+    assert aggregate(rounds, "last") == [0.6, 0.4]
+    assert aggregate(rounds, "mean") == pytest.approx([0.4, 0.6])
+    with pytest.raises(UserError, match="unknown --aggregate 'vote'"):
+        aggregate(rounds, "vote")
+
+
+def test_teacher_id_changes_with_every_setting():
+    base = TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64)
+    ids = {base.teacher_id, TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, rounds=1).teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "c" * 64).teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id}
+    assert len(ids) == 4 and all(len(i) == 12 for i in ids)
+    assert call_seed(0, "ab", 0, 1, 2) == call_seed(0, "ab", 0, 1, 2) != call_seed(0, "ab", 1, 1, 2)
