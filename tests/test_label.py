@@ -202,7 +202,7 @@ def test_http_backend_against_a_real_server(tiny, tmp_path, server):
 def test_bad_inputs_are_clear_errors(tiny, tmp_path, llm):
     with pytest.raises(UserError, match="no dataset at"):
         label(LabelConfig(data=tmp_path / "missing"))
-    with pytest.raises(UserError, match="model file .* does not exist"):
+    with pytest.raises(UserError, match=r"model file .* does not exist"):
         label(LabelConfig(data=_copy(tiny, tmp_path, "a"), model=tmp_path / "nope.gguf"))
     fake = tmp_path / "fake.gguf"
     fake.write_bytes(b"PK\x03\x04 not a model")

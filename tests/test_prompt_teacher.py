@@ -34,7 +34,7 @@ def test_template_files_are_checked(tmp_path):
     bad.write_text("name: x\nanswer_cue: A: {\n---\n$observation\nB:")
     with pytest.raises(UserError, match="must end with its answer_cue"):
         load_template(bad)
-    with pytest.raises(UserError, match="no prompt template 'missing.txt'"):
+    with pytest.raises(UserError, match=r"no prompt template 'missing\.txt'"):
         load_template("missing.txt")
     good = tmp_path / "g.txt"
     good.write_text("name: mine\nanswer_cue: Do: {\n---\n$task\n$observation\n$debate\nDo: {")
