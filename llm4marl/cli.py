@@ -164,7 +164,7 @@ def label(
     rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
     aggregate: Annotated[str, typer.Option(help="Teacher = last round | mean over rounds.")] = "last",
     length_norm: Annotated[bool, typer.Option("--length-norm/--no-length-norm",
-                                              help="score: per-token likelihood.")] = False,
+                                              help="score: per-token likelihood.")] = True,
     order_average: Annotated[int, typer.Option(help="score: rotations of listed options averaged.")] = 1,
     samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
     temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The main job on the embedded defaults: set up, collect exploratory rollouts of RedBlueDoors-6x6,
-# and look at what was written with DuckDB. Rerunning it resumes (nothing is collected twice).
+# label every distinct situation with the embedded LLM (score mode, 2 debate rounds), and look at
+# what was written with DuckDB. Rerunning it resumes (nothing is collected or asked twice).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/setup.sh
@@ -22,3 +23,11 @@ print("The most frequent situations and what the scripted chooser would do there
 duckdb.sql(f"""select text, oracle_option, count(*) as n from {rows}
                group by all order by n desc limit 8""").show(max_width=200)
 PY
+llm4marl label "$DATA"
+echo
+echo "How often the teacher's choice is the scripted chooser's, per debate round (uniform would be ~0.2):"
+llm4marl sql "$DATA" "select l.round, round(avg((l.choice = o.oracle_option)::int), 3) as agreement,
+                             count(*) as agent_steps
+                      from labels l join observations o using (context_id, agent) group by l.round order by 1"
+echo "Where debate changed an agent's mind:"
+llm4marl sql "$DATA" "select text, choices from debate where changed order by text limit 10"

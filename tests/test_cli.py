@@ -47,3 +47,18 @@ def test_bad_input_is_one_clear_line(tmp_path: Path):
 def test_help_has_examples():
     result = runner.invoke(app, ["collect", "--help"])
     assert result.exit_code == 0 and "Examples" in result.output
+
+
+def test_label_and_sql_through_the_cli(tmp_path: Path):
+    out = tmp_path / "d"
+    collected = runner.invoke(app, ["collect", "--env", "SimpleDoorKey", "--episodes", "2", "--out", str(out)])
+    assert collected.exit_code == 0
+    result = runner.invoke(app, ["label", str(out), "--limit", "1", "--rounds", "1"])
+    assert result.exit_code == 0, result.output
+    assert "labelled 1 contexts with 1 LLM calls" in result.output
+    again = runner.invoke(app, ["label", str(out), "--limit", "1", "--rounds", "1"])
+    assert "labelled 0 contexts with 0 LLM calls" in again.output and "1 were already labelled" in again.output
+    bad = runner.invoke(app, ["label", str(out), "--model", str(tmp_path / "none.gguf")])
+    assert bad.exit_code == 2 and "does not exist" in bad.output and "Traceback" not in bad.output
+    rows = runner.invoke(app, ["sql", str(out), "select count(*) as n from labels", "-f", "json"])
+    assert rows.exit_code == 0 and '"n": 1' in rows.output

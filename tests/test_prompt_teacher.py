@@ -72,3 +72,20 @@ def test_teacher_id_changes_with_every_setting():
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id}
     assert len(ids) == 4 and all(len(i) == 12 for i in ids)
     assert call_seed(0, "ab", 0, 1, 2) == call_seed(0, "ab", 0, 1, 2) != call_seed(0, "ab", 1, 1, 2)
+
+
+def test_agreement_on_a_hand_made_case():
+    from llm4marl.pipeline.quality import Target, agreement, baselines
+
+    targets = {("a", 0): Target("open red door", 0.75, 4), ("a", 1): Target("explore", 1.0, 4),
+               ("b", 0): Target("wait", 1.0, 2)}
+    teacher = {("a", 0): (("explore", "open red door"), [0.4, 0.6]),   # right, p = 0.6
+               ("a", 1): (("explore", "wait"), [0.5, 0.5]),            # tie: the first listed wins, right
+               ("b", 0): (("explore", "wait"), [0.9, 0.1])}            # wrong, p = 0.1
+    result = agreement(teacher, targets)
+    assert result.top1 == pytest.approx(2 / 3) and result.mean_p == pytest.approx((0.6 + 0.5 + 0.1) / 3)
+    options = {k: v[0] for k, v in teacher.items()}
+    base = baselines(options, targets, list(teacher))
+    assert base["always explore"].top1 == pytest.approx(1 / 3)
+    assert base["uniform"].mean_p == pytest.approx(0.5) and base["uniform"].top1 == pytest.approx(0.5)
+    assert base["text-only ceiling"].top1 == pytest.approx((0.75 + 1 + 1) / 3)

@@ -55,7 +55,7 @@ class LabelConfig:
     mode: str = "score"              # score | sample
     rounds: int = 2                  # debate rounds (1: no debate)
     aggregate: str = "last"          # the teacher training reads: last round | mean over rounds
-    length_norm: bool = False
+    length_norm: bool = True         # per-token likelihood: the best elicitation measured (README)
     order_average: int = 1
     samples: int = 10
     temperature: float = 1.0

@@ -1,0 +1,82 @@
+"""Benchmark: what ``label`` costs on top of the model itself.
+
+With the embedded model, in one process:
+
+- score mode, 1 round: seconds per (agent, round) label through ``llm4marl.pipeline.label``;
+- raw: llama.cpp evaluating the same tokens (each label's prompt followed by its options' tokens,
+  decoded from an empty cache in full batches), measured right after on the same prompts;
+- their ratio (goal <= 1.5);
+- sample mode (10 samples) per label, and the cost factor of debate (2 rounds against 1).
+
+    python benchmarks/label.py [--contexts 12]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import duckdb
+
+from llm4marl.pipeline.backends import LlamaCppBackend
+from llm4marl.pipeline.collect import CollectConfig, collect
+from llm4marl.pipeline.label import LabelConfig, label
+
+
+def raw_seconds(backend: LlamaCppBackend, data: Path) -> tuple[float, int]:
+    """llama.cpp alone on the tokens the labels needed: prompt + every option, one sequence."""
+    rows = duckdb.sql(f"""select t.prompt, l.options from '{data}/transcripts/*.parquet' t
+                          join '{data}/labels/*.parquet' l using (context_id, agent, round)""").fetchall()
+    total, tokens = 0.0, 0
+    for prompt, options in rows:
+        seq = backend.tokenize(prompt + "".join(o + "}" for o in options))
+        start = time.perf_counter()
+        backend._prefill(seq)
+        total += time.perf_counter() - start
+        tokens += len(seq)
+    return total, tokens
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--contexts", type=int, default=12)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp())
+    base = tmp / "base"
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=base, episodes=20, policy="skills", seed=7))
+    backend = LlamaCppBackend()
+    backend.score("warm up", [" a", " b"])
+
+    def run(name: str, **kw) -> tuple[float, int, Path]:
+        data = tmp / name
+        shutil.rmtree(data, ignore_errors=True)
+        shutil.copytree(base, data)
+        result = label(LabelConfig(data=data, limit=args.contexts, **kw), backend=backend)
+        n = duckdb.sql(f"select count(*) from '{data}/labels/*.parquet'").fetchall()[0][0]
+        return result.seconds, n, data
+
+    ratios, per_label, raw_per_label = [], [], []
+    for r in range(args.repeats):  # ours then raw, alternately: machine noise hits both alike
+        ours, n, data = run(f"score{r}", rounds=1)
+        raw, tokens = raw_seconds(backend, data)
+        ratios.append(ours / raw)
+        per_label.append(ours / n)
+        raw_per_label.append(raw / n)
+    two, n2, _ = run("debate", rounds=2)
+    one, n1, _ = run("single", rounds=1)
+    sample, ns, _ = run("sample", rounds=1, mode="sample", samples=10)
+    print(f"{args.contexts} contexts of RedBlueDoors-6x6, embedded {backend.name}, {backend.n_threads} threads")
+    print(f"score mode       {min(per_label):.3f} s per (agent, round) label")
+    print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
+    print(f"ratio            {min(ratios):.2f}  (runs: {', '.join(f'{x:.2f}' for x in ratios)}; goal <= 1.5)")
+    print(f"sample mode      {sample / ns:.3f} s per label (10 samples)")
+    print(f"debate           {two / one:.2f}x the time of one round for the same contexts "
+          f"({n2 / n1:.0f}x the labels)")
+
+
+if __name__ == "__main__":
+    main()

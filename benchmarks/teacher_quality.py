@@ -1,0 +1,126 @@
+"""Benchmark: how good a teacher is the LLM? Agreement with the scripted chooser, per prompt style
+and per debate round, beside the always-explore and uniform baselines.
+
+Collects fresh exploratory datasets (skills policy, seeds the prompts have never seen), takes up to
+``--contexts`` distinct joint situations per env, drops any agent text that appears verbatim in a
+template's worked examples, labels them with every style, and reports top-1 agreement with the
+chooser's most frequent option and the mean probability given to it (see llm4marl.pipeline.quality).
+
+    python benchmarks/teacher_quality.py [--contexts 12] [--model PATH] [--out results.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from llm4marl.datasets.store import Dataset
+from llm4marl.envs import resolve
+from llm4marl.pipeline.backends import LlamaCppBackend
+from llm4marl.pipeline.collect import CollectConfig, collect
+from llm4marl.pipeline.label import LabelConfig, distinct_contexts, make_spec
+from llm4marl.pipeline.prompt import BUILTIN, load_template, task_for
+from llm4marl.pipeline.quality import agreement, baselines, oracle_targets
+from llm4marl.pipeline.teacher import Teacher, aggregate
+
+ENVS = ("RedBlueDoors-6x6", "LockedHallway-2Rooms", "BlockedUnlockPickup", "SimpleDoorKey", "LavaDoorKey")
+#: (label, template, length_norm, order_average)
+STYLES = (
+    ("zero-shot", "zeroshot", False, 1),
+    ("zero-shot, length-normalised", "zeroshot", True, 1),
+    ("paper's CoT (Fig. 2)", "cot", False, 1),
+    ("4-shot examples", "kshot", False, 1),
+    ("4-shot examples, length-normalised", "kshot", True, 1),
+    ("options listed", "options", False, 1),
+    ("options listed, averaged over 3 orders", "options", False, 3),
+)
+
+
+def example_texts() -> set[str]:
+    """Observations written into the templates' worked examples (never evaluated)."""
+    out = set()
+    for name in BUILTIN:
+        for line in load_template(name).body.splitlines():
+            if line.startswith("Observation: You are agent"):
+                out.add(line.removeprefix("Observation: ").split(" What should")[0])
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--contexts", type=int, default=12, help="joint situations per env")
+    parser.add_argument("--episodes", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=1000, help="collect seed (another seed: fresh situations)")
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--styles", nargs="*", default=None, help="labels of STYLES to run (default: all)")
+    parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
+    args = parser.parse_args()
+
+    backend = LlamaCppBackend(args.model)
+    examples = example_texts()
+    work = []  # (env, dataset, task, [(cid, texts, options)])
+    tmp = Path(tempfile.mkdtemp())
+    for env in ENVS:
+        out = tmp / env
+        collect(CollectConfig(env=env, out=out, episodes=args.episodes, policy="skills", seed=args.seed))
+        dataset = Dataset.open(out)
+        contexts = distinct_contexts(dataset)
+        ids = sorted(cid for cid, (texts, _) in contexts.items() if not set(texts) & examples)
+        step = max(1, len(ids) // args.contexts)
+        chosen = ids[::step][: args.contexts]
+        task = task_for(resolve(env).family, dataset.manifest["env"]["kwargs"])
+        work.append((env, dataset, task, [(cid, *contexts[cid]) for cid in chosen]))
+    targets, options = {}, {}
+    for _, dataset, _, items in work:
+        targets.update(oracle_targets(dataset))
+        for cid, _texts, opts in items:
+            for a, o in enumerate(opts):
+                options[(cid, a)] = o
+    keys = sorted(options)
+    print(f"{len(keys)} (context, agent) pairs from {sum(len(w[3]) for w in work)} joint situations over "
+          f"{len(ENVS)} envs; model {backend.name}")
+
+    results: dict[str, dict] = {"baselines": {k: vars(v) for k, v in baselines(options, targets, keys).items()},
+                                "styles": {}, "pairs": len(keys), "model": backend.name}
+    for name, v in results["baselines"].items():
+        print(f"{name:<44} top-1 {v['top1']:.3f}   mean P(oracle) {v['mean_p']:.3f}")
+    for label, template_name, length_norm, order_average in STYLES:
+        if args.styles and label not in args.styles:
+            continue
+        template = load_template(template_name)
+        started = time.perf_counter()
+        per_round: dict[int, dict] = {1: {}, 2: {}}
+        per_env: dict[str, dict] = {}
+        for env, _dataset, task, items in work:
+            config = LabelConfig(data=tmp, rounds=2, length_norm=length_norm, order_average=order_average)
+            spec = make_spec(config, template, backend.name, backend.sha256)
+            teacher = Teacher(backend, template, spec, task)
+            for cid, texts, opts in items:
+                result = teacher.label(cid, texts, opts)
+                for lab in result.labels:
+                    per_round[lab.round][(cid, lab.agent)] = (lab.options, lab.probs)
+                    per_env.setdefault(env, {})[(cid, lab.agent)] = (lab.options, lab.probs)
+        mean = {k: (per_round[1][k][0], aggregate([per_round[1][k][1], per_round[2][k][1]], "mean"))
+                for k in per_round[1]}
+        row = {"round 1": vars(agreement(per_round[1], targets)), "round 2": vars(agreement(per_round[2], targets)),
+               "mean of rounds": vars(agreement(mean, targets)),
+               "per env (round 1)": {env: vars(agreement({k: v for k, v in per_round[1].items() if k in d},
+                                                         targets)) for env, d in per_env.items()},
+               "seconds": time.perf_counter() - started}
+        results["styles"][label] = row
+        print(f"{label:<44} top-1 {row['round 1']['top1']:.3f} / {row['round 2']['top1']:.3f} / "
+              f"{row['mean of rounds']['top1']:.3f}   mean P(oracle) {row['round 1']['mean_p']:.3f} / "
+              f"{row['round 2']['mean_p']:.3f} / {row['mean of rounds']['mean_p']:.3f}   ({row['seconds']:.0f}s)",
+              flush=True)
+        if args.out:
+            args.out.write_text(json.dumps(results, indent=2))
+    best = max(results["styles"].items(), key=lambda kv: (kv[1]["round 1"]["top1"], kv[1]["round 1"]["mean_p"]))
+    print(f"\nbest style by round-1 top-1 agreement: {best[0]}")
+    print("columns: round 1 / round 2 (debate) / mean of the two rounds (voting)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""How good is a teacher? Its agreement with the scripted chooser on the situations of a dataset.
+
+The chooser's option depends on the full state, not only on the text an agent reads (in
+RedBlueDoors whichever agent is nearer opens the red door), so one (context, agent) can carry several
+``oracle_option``s. The target of a (context, agent) is its most frequent one; ``ceiling`` is the
+share of its rows that agree with it: what a perfect text-only teacher would score.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import duckdb
+
+from llm4marl.datasets.store import Dataset
+
+Key = tuple[str, int]  # (context_id, agent)
+
+
+@dataclass(frozen=True)
+class Target:
+    option: str     # the chooser's most frequent option there
+    share: float    # fraction of the rows where the chooser said exactly that
+    rows: int
+
+
+@dataclass(frozen=True)
+class Agreement:
+    top1: float     # how often the teacher's most probable option is the target
+    mean_p: float   # mean probability the teacher gives the target
+    n: int          # (context, agent) pairs compared
+
+
+def oracle_targets(dataset: Dataset) -> dict[Key, Target]:
+    rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
+                          from read_parquet('{dataset.glob("observations")}') group by all""").fetchall()
+    counts: dict[Key, Counter[str]] = {}
+    for cid, agent, option, n in rows:
+        counts.setdefault((cid, agent), Counter())[option] += n
+    out = {}
+    for key, counter in counts.items():
+        (option, n), total = counter.most_common(1)[0], sum(counter.values())
+        out[key] = Target(option, n / total, total)
+    return out
+
+
+def agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]], targets: Mapping[Key, Target],
+              keys: Sequence[Key] | None = None) -> Agreement:
+    """Top-1 agreement and mean probability of the target over ``keys`` (default: all the teacher has)."""
+    keys = list(teacher) if keys is None else list(keys)
+    if not keys:
+        return Agreement(float("nan"), float("nan"), 0)
+    top1 = p_sum = 0.0
+    for key in keys:
+        options, probs = teacher[key]
+        target = targets[key].option
+        best = max(range(len(options)), key=lambda i: (probs[i], -i))
+        top1 += options[best] == target
+        p_sum += probs[options.index(target)] if target in options else 0.0
+    return Agreement(top1 / len(keys), p_sum / len(keys), len(keys))
+
+
+def baselines(options: Mapping[Key, Sequence[str]], targets: Mapping[Key, Target],
+              keys: Sequence[Key]) -> dict[str, Agreement]:
+    """The teachers any LLM must beat: always explore, uniform over the admissible options, always the
+    longest option (what a length bias alone would pick), and the text-only ceiling."""
+    explore = {k: (tuple(options[k]), [1.0 if o == "explore" else 0.0 for o in options[k]]) for k in keys}
+    longest = {}
+    for k in keys:
+        best = max(range(len(options[k])), key=lambda i: (len(options[k][i]), -i))
+        longest[k] = (tuple(options[k]), [1.0 if i == best else 0.0 for i in range(len(options[k]))])
+    uniform = {k: (tuple(options[k]), [1.0 / len(options[k])] * len(options[k])) for k in keys}
+    uniform_top1 = sum(1.0 / len(options[k]) for k in keys) / len(keys)  # expected, ties broken at random
+    u = agreement(uniform, targets, keys)
+    ceiling = sum(targets[k].share for k in keys) / len(keys)
+    return {"always explore": agreement(explore, targets, keys),
+            "uniform": Agreement(uniform_top1, u.mean_p, u.n),
+            "always the longest option": agreement(longest, targets, keys),
+            "text-only ceiling": Agreement(ceiling, ceiling, len(keys))}
