@@ -137,9 +137,9 @@ label(LabelConfig(data=Path(sys.argv[1]), rounds=1, batch_contexts=1))
 
 def test_kill_during_label_then_resume(tmp_path, llm):
     data = tmp_path / "d"
-    collect(CollectConfig(env="LockedHallway-2Rooms", out=data, episodes=4, policy="skills", seed=1))
+    collect(CollectConfig(env="SimpleDoorKey", out=data, episodes=6, policy="skills", seed=1))
     total = len(distinct_contexts(Dataset.open(data)))
-    assert total >= 6
+    assert total >= 5
     child = subprocess.Popen([sys.executable, "-c", _CHILD, str(data)], stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while time.time() < deadline and len(list((data / "labels").glob("part-*.parquet"))) < 2:
