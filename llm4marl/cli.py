@@ -19,6 +19,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from rich.text import Text
 
 from llm4marl.errors import UserError
 
@@ -256,10 +257,88 @@ def sql(
         for name in result.column_names:
             table.add_column(name, overflow="fold")
         for row in result.slice(0, max_rows).to_pylist():
-            table.add_row(*(_cell(v) for v in row.values()))
+            table.add_row(*(Text(_cell(v)) for v in row.values()))  # Text: "[a, b]" is no markup
         console.print(table)
         if result.num_rows > max_rows:
             console.print(f"[dim]{result.num_rows - max_rows} more rows (--max-rows, or --format csv)[/]")
+
+
+@app.command(epilog="""Examples:
+
+  llm4marl train --env RedBlueDoors-6x6 --out runs/mappo                       (plain MAPPO, lambda = 0)
+
+  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --out runs/llm       (distilled from the LLM labels)
+
+  llm4marl train --env RedBlueDoors-6x6 --teacher uniform --out runs/uniform   (control: the skills alone)
+
+  llm4marl train --env RedBlueDoors-6x6 --teacher oracle:0.5 --out runs/o50    (control: a teacher of known accuracy)
+
+  llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
+""")
+@_user_errors
+def train(
+    env: Annotated[str | None, typer.Option("--env", "-e", help="Env id (not needed with --resume).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run directory.")] = None,
+    labels: Annotated[Path | None, typer.Option(help="A labelled dataset of the same env.")] = None,
+    teacher: Annotated[str | None, typer.Option(
+        help="labels | uniform | oracle | oracle:P (default: labels with --labels, else none).")] = None,
+    teacher_coef: Annotated[float | None, typer.Option(help="lambda_0 of the KL term; 0 = plain MAPPO.")] = None,
+    anneal_steps: Annotated[int | None, typer.Option(help="Env steps over which lambda decays to 0.")] = None,
+    total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
+    num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
+    seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
+    config: Annotated[Path | None, typer.Option(help="A TOML file of these settings; flags override it.")] = None,
+    resume: Annotated[Path | None, typer.Option(help="Continue the run in this directory.")] = None,
+) -> None:
+    """Train MAPPO with a KL term toward the teacher, annealed to zero (stage three)."""
+    import tomllib
+
+    from llm4marl.distill.train import TrainConfig
+    from llm4marl.distill.train import train as run_train
+
+    settings: dict[str, Any] = {}
+    if config is not None:
+        try:
+            settings = tomllib.loads(config.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise UserError(f"cannot read --config {config}: {e}") from None
+    flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
+             "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed}
+    settings.update({k: v for k, v in flags.items() if v is not None})
+    if resume is not None:
+        settings.setdefault("env", "-")
+        settings["out"] = resume
+    unknown = set(settings) - set(TrainConfig.__dataclass_fields__)
+    if unknown:
+        raise UserError(f"unknown setting(s) in --config: {', '.join(sorted(unknown))}.")
+    if "env" not in settings or "out" not in settings:
+        raise UserError("train needs --env and --out (or --resume RUN).")
+    settings["out"] = Path(settings["out"])
+    if settings.get("labels") is not None:
+        settings["labels"] = Path(settings["labels"])
+    cfg = TrainConfig(**settings)
+    progress = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("iterations"),
+                        TextColumn("{task.fields[live]}"), TimeElapsedColumn(), console=err_console)
+    with progress:
+        task = progress.add_task("train", total=None, live="")
+
+        def on_iteration(row: dict[str, float], total: int) -> None:
+            live = (f"steps {row['env_steps']:,.0f}  success {row['success_rate']:.2f}  "
+                    f"return {row['mean_return']:.3f}  KL {row['kl_to_teacher']:.3f}  "
+                    f"lambda {row['teacher_coef']:.2f}  {row['sps']:,.0f} sps")
+            progress.update(task, completed=row["iteration"], total=total, live=live)
+
+        try:
+            result = run_train(cfg, resume=resume is not None, on_iteration=on_iteration)
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print(f"[yellow]interrupted:[/] the last iteration is saved in {cfg.out}; "
+                              f"continue with --resume {cfg.out}.")
+            raise typer.Exit(130) from None
+    last = result.metrics[-1] if result.metrics else {}
+    console.print(f"[green]trained[/] {result.iterations} iterations ({result.env_steps:,} env steps) in "
+                  f"{result.seconds:.0f}s into {result.out}; last eval success "
+                  f"{last.get('eval_success_rate', float('nan')):.2f}.")
 
 
 def _cell(value: Any) -> str:

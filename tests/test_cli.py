@@ -62,3 +62,19 @@ def test_label_and_sql_through_the_cli(tmp_path: Path):
     assert bad.exit_code == 2 and "does not exist" in bad.output and "Traceback" not in bad.output
     rows = runner.invoke(app, ["sql", str(out), "select count(*) as n from labels", "-f", "json"])
     assert rows.exit_code == 0 and '"n": 1' in rows.output
+
+
+def test_train_through_the_cli(tmp_path: Path):
+    config = tmp_path / "train.toml"
+    config.write_text('num_envs = 2\nrollout_steps = 16\nepochs = 1\neval_every = 1\neval_episodes = 1\n')
+    run = tmp_path / "run"
+    result = runner.invoke(app, ["train", "--env", "RedBlueDoors-6x6", "--teacher", "uniform", "--total-steps", "32",
+                                 "--config", str(config), "--out", str(run)])
+    assert result.exit_code == 0, result.output
+    assert "trained 1 iterations (32 env steps)" in result.output
+    assert (run / "metrics.parquet").exists()
+    more = runner.invoke(app, ["train", "--resume", str(run), "--total-steps", "64"])
+    assert more.exit_code == 0 and "trained 2 iterations" in more.output
+    bad = runner.invoke(app, ["train", "--env", "RedBlueDoors-6x6", "--teacher", "genius",
+                              "--out", str(tmp_path / "b")])
+    assert bad.exit_code == 2 and "unknown --teacher 'genius'" in bad.output

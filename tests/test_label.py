@@ -30,14 +30,6 @@ def llm() -> LlamaCppBackend:
     return LlamaCppBackend()
 
 
-@pytest.fixture(scope="session")
-def tiny(tmp_path_factory) -> Path:
-    """RedBlueDoors-6x6, two oracle episodes: a handful of distinct contexts."""
-    out = tmp_path_factory.mktemp("tiny") / "rbd"
-    collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=2, policy="oracle", seed=3))
-    return out
-
-
 def _copy(src: Path, tmp_path: Path, name: str = "d") -> Path:
     dst = tmp_path / name
     shutil.copytree(src, dst)

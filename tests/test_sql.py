@@ -63,3 +63,8 @@ def test_debate_view_shows_changed_minds(small_dataset, tmp_path):
     changed = query(Dataset.open(data), "select agent, choices, first_choice, last_choice from debate where changed")
     assert changed.to_pylist() == [{"agent": 0, "choices": ["explore", "open red door"], "first_choice": "explore",
                                     "last_choice": "open red door"}]
+
+
+def test_table_output_shows_lists(small_dataset):
+    result = runner.invoke(app, ["sql", str(small_dataset), "select ['open red door', 'wait'] as choices"])
+    assert "[open red door, wait]" in result.output

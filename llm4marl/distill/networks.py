@@ -1,0 +1,97 @@
+"""Actor and centralised critic, and how observations and states become their inputs.
+
+Cells are one-hot encoded (type, colour, state); the actor sees one agent's view, its direction and
+its agent id; the critic sees the env's global ``state()`` and the agent id. Defaults follow the
+MAPPO reference implementation (marlbenchmark/on-policy): hidden 64, LayerNorm, orthogonal init,
+policy-head gain 0.01.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from llm4marl.envs.adapter import AGENT_STATE_FEATURES, GridParallelEnv
+
+N_TYPES, N_COLOURS, N_STATES = 11, 6, 4  # multigrid types; colours; door states 0-2, agent directions 0-3
+CELL = N_TYPES + N_COLOURS + N_STATES
+N_ACTIONS = 7
+_EYE = {k: np.eye(k, dtype=np.float32) for k in (N_TYPES, N_COLOURS, N_STATES, 4)}
+
+
+def encode_cells(cells: np.ndarray) -> np.ndarray:
+    """[..., 3] uint8 (type, colour, state) -> [..., CELL] float32 one-hot."""
+    t = np.minimum(cells[..., 0], N_TYPES - 1)
+    c = np.minimum(cells[..., 1], N_COLOURS - 1)
+    s = np.minimum(cells[..., 2], N_STATES - 1)
+    return np.concatenate([_EYE[N_TYPES][t], _EYE[N_COLOURS][c], _EYE[N_STATES][s]], axis=-1)
+
+
+class Encoder:
+    """Turns one env's observations and state into actor and critic inputs."""
+
+    def __init__(self, env: GridParallelEnv) -> None:
+        world = env.world
+        self.n_agents = world.num_agents
+        self.view = env.view_size
+        self.width, self.height = world.width, world.height
+        self.actor_dim = self.view * self.view * CELL + 4 + self.n_agents
+        self.critic_dim = self.width * self.height * CELL + self.n_agents * (4 + 3 + N_TYPES + N_COLOURS) \
+            + self.n_agents
+
+    def actor(self, images: np.ndarray, directions: np.ndarray, agents: np.ndarray) -> np.ndarray:
+        """images [B, v, v, 3], directions [B], agents [B] -> [B, actor_dim]."""
+        b = len(images)
+        return np.concatenate([encode_cells(images).reshape(b, -1), _EYE[4][directions % 4],
+                               np.eye(self.n_agents, dtype=np.float32)[agents]], axis=1)
+
+    def critic(self, states: np.ndarray, agents: np.ndarray) -> np.ndarray:
+        """states [B, state_size] uint8 -> [B, critic_dim]."""
+        b = len(states)
+        cells = self.width * self.height * 3
+        grid = encode_cells(states[:, :cells].reshape(b, -1, 3)).reshape(b, -1)
+        per = states[:, cells:].reshape(b, self.n_agents, AGENT_STATE_FEATURES).astype(np.int64)
+        direction, x, y, term = per[..., 0], per[..., 1], per[..., 2], per[..., 3]
+        feats = np.concatenate([
+            _EYE[4][direction % 4], (x / self.width)[..., None].astype(np.float32),
+            (y / self.height)[..., None].astype(np.float32), term[..., None].astype(np.float32),
+            _EYE[N_TYPES][np.minimum(per[..., 4], N_TYPES - 1)],
+            _EYE[N_COLOURS][np.minimum(per[..., 5], N_COLOURS - 1)],
+        ], axis=-1).reshape(b, -1)
+        return np.concatenate([grid, feats, np.eye(self.n_agents, dtype=np.float32)[agents]], axis=1)
+
+
+def _layer(n_in: int, n_out: int, gain: float = float(np.sqrt(2))) -> nn.Linear:
+    layer = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(n_in: int, hidden: int, n_out: int, head_gain: float) -> nn.Sequential:
+    return nn.Sequential(
+        nn.LayerNorm(n_in), _layer(n_in, hidden), nn.ReLU(), nn.LayerNorm(hidden),
+        _layer(hidden, hidden), nn.ReLU(), nn.LayerNorm(hidden), _layer(hidden, n_out, head_gain))
+
+
+class Actor(nn.Module):
+    """Shared by all agents: logits over the 7 primitive actions."""
+
+    def __init__(self, n_in: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = mlp(n_in, hidden, N_ACTIONS, head_gain=0.01)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class Critic(nn.Module):
+    """Centralised: V(global state, agent id), in normalised units."""
+
+    def __init__(self, n_in: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = mlp(n_in, hidden, 1, head_gain=1.0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).squeeze(-1)

@@ -1,0 +1,72 @@
+"""The teacher policy at training time: pi_T(a|s) = sum_k p_k pi_k(a|s).
+
+p_k comes from a teacher source, pi_k is option k's scripted skill run on the live state (one-hot on
+its action). Sources:
+
+- ``labels``: the LLM's stored distribution for the agent's context (none if the context was never
+  labelled: that step has no KL term);
+- ``uniform`` (a control): uniform over the admissible options, what the skills alone give;
+- ``oracle`` (a control): the scripted chooser's option;
+- ``oracle:P`` (a control of known accuracy): the chooser's option with probability P, else uniform
+  over the admissible options.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from llm4marl.errors import UserError
+from llm4marl.pipeline.situation import SituationTracker
+
+N_ACTIONS = 7
+CONTROLS = ("uniform", "oracle")
+
+
+def parse_teacher(kind: str) -> tuple[str, float]:
+    """``"labels"``, ``"uniform"``, ``"oracle"``, ``"oracle:0.5"`` -> (source, P)."""
+    if kind in ("labels", "uniform", "oracle"):
+        return kind, 1.0
+    if kind.startswith("oracle:"):
+        try:
+            p = float(kind.split(":", 1)[1])
+        except ValueError:
+            p = -1.0
+        if 0.0 <= p <= 1.0:
+            return "oracle", p
+    raise UserError(f"unknown --teacher {kind!r}; choose labels, uniform, oracle or oracle:P with P in [0, 1].")
+
+
+class TeacherPolicy:
+    def __init__(self, kind: str,
+                 table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None) -> None:
+        self.source, self.p = parse_teacher(kind)
+        self.kind = kind
+        if self.source == "labels" and table is None:
+            raise UserError("--teacher labels needs --labels DATA (a labelled dataset).")
+        self.table = table or {}
+
+    def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
+        if self.source == "labels":
+            return self.table.get((tracker.context_id, a))
+        options = tracker.options[a]
+        uniform = [1.0 / len(options)] * len(options)
+        if self.source == "uniform":
+            return options, uniform
+        chosen = tracker.oracle[a]
+        probs = [(1.0 - self.p) * u + (self.p if o == chosen else 0.0) for o, u in zip(options, uniform, strict=True)]
+        return options, probs
+
+    def distribution(self, tracker: SituationTracker, a: int) -> np.ndarray | None:
+        """pi_T(.|s) over the primitive actions for agent ``a``, or None without a teacher here."""
+        found = self.option_probs(tracker, a)
+        if found is None:
+            return None
+        options, probs = found
+        out = np.zeros(N_ACTIONS, dtype=np.float32)
+        for option, p in zip(options, probs, strict=True):
+            if p > 0:
+                out[tracker.skill_action(a, option)] += p
+        total = out.sum()
+        return out / total if total > 0 else None
