@@ -190,3 +190,24 @@ def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatc
         train(TrainConfig(env="-", out=run, total_steps=2 * 32 * 2), resume=True)
     assert (run / "checkpoint-latest.pt").read_bytes() == good
     assert len(pq.read_table(run / METRICS)) == 1
+
+
+def test_refresh_adds_labels_that_a_second_run_finds(labelled, tmp_path: Path):
+    import shutil
+
+    from llm4marl.datasets.store import Dataset
+
+    store = tmp_path / "store"
+    shutil.copytree(labelled, store)
+    before = Dataset.open(store).manifest["counts"]["labels_rows"]
+    first = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "a", labels=store, total_steps=2 * 32 * 2,
+                              refresh_contexts=3, anneal_steps=10_000, **TINY))
+    new = sum(m["new_labels"] for m in first.metrics)
+    assert new > 0
+    after = Dataset.open(store).manifest["counts"]
+    assert after["labels_rows"] == before + sum(  # one round: one row per agent of each new context
+        2 for _ in range(new))
+    second = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "b", labels=store, total_steps=2 * 32,
+                               refresh=False, anneal_steps=10_000, **TINY))
+    assert second.metrics[0]["label_hit_rate"] > first.metrics[0]["label_hit_rate"]
+    assert second.metrics[0]["new_labels"] == 0

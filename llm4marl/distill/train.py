@@ -79,6 +79,8 @@ class TrainConfig:
     eval_every: int = 10              # iterations between greedy evaluations [O]
     eval_episodes: int = 20           # fixed seeds [O]
     teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
+    refresh: bool = True              # label situations the store lacks, with the store's own teacher
+    refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -144,6 +146,9 @@ class Trainer:
         kind = config.teacher_kind
         table = _load_labels(config, spec.id) if kind == "labels" else None
         self.teacher = TeacherPolicy(kind, table) if kind is not None and config.teacher_coef > 0 else None
+        self._refresher: _Refresher | None = None
+        if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
+            self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts)
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
@@ -237,6 +242,8 @@ class Trainer:
                             hits += 1
                             buf_teacher[t, e * self.n_agents + a] = probs
                             buf["has_t"][t, e * self.n_agents + a] = 1.0
+                        elif self._refresher is not None:
+                            self._refresher.missed(tracker)
                 step_actions = {name: int(acts[e * self.n_agents + env.agent_index[name]]) for name in live}
                 self.history[e][1].append(step_actions)
                 obs, rewards, _, _, infos = env.step(step_actions)
@@ -260,6 +267,7 @@ class Trainer:
         tensors = {k: torch.from_numpy(v) for k, v in buf.items()}
         adv, returns = gae(tensors["rew"], tensors["val"], tensors["done"], last_value, cfg.gamma, cfg.gae_lambda)
         self.value_norm.update(returns[tensors["alive"] > 0])
+        new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and coef > 0 else 0
         stats = self._update(torch.from_numpy(buf_actor), torch.from_numpy(buf_critic), tensors, adv, returns,
                              torch.from_numpy(buf_teacher), coef)
         self.iteration_done += 1
@@ -271,7 +279,7 @@ class Trainer:
             "mean_return": float(np.mean([r for r, *_ in episodes])) if episodes else math.nan,
             "episode_length": float(np.mean([n for _, n, _ in episodes])) if episodes else math.nan,
             "teacher_coef": coef, "label_hit_rate": hits / asked if asked else math.nan,
-            "new_labels": 0, "sps": T * cfg.num_envs / seconds, **stats,
+            "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, **stats,
         }
 
     def _update(self, actor_in: torch.Tensor, critic_in: torch.Tensor, buf: dict[str, torch.Tensor],
@@ -391,6 +399,46 @@ class Trainer:
         self.episodes_started = extra["episodes_started"]
         self.ep_return = np.asarray(extra["ep_return"], dtype=np.float64)
         self.ep_length = np.asarray(extra["ep_length"], dtype=np.int64)
+
+
+class _Refresher:
+    """Labels, between iterations, the situations training met that the store lacks: by the very
+    teacher the store was made with, appended to the store as new parts (the next run starts with
+    them). Until then those steps have no KL term."""
+
+    def __init__(self, store: Dataset, teacher_id: str | None, per_iteration: int) -> None:
+        from llm4marl.pipeline.label import resolve_teacher_id
+
+        self.store = store
+        self.teacher_id = resolve_teacher_id(store, teacher_id)
+        self.per_iteration = per_iteration
+        self.how = store.manifest["teachers"][self.teacher_id].get("aggregate", "last")
+        self.pending: dict[str, tuple[int, list[str], list[tuple[str, ...]]]] = {}
+        self._teacher = None  # the LLM, loaded at the first refresh
+
+    def missed(self, tracker: SituationTracker) -> None:
+        seen, texts, options = self.pending.get(tracker.context_id, (0, list(tracker.texts), list(tracker.options)))
+        self.pending[tracker.context_id] = (seen + 1, texts, options)
+
+    def refresh(self, table: dict) -> int:
+        from llm4marl.pipeline.label import label_contexts, teacher_from_manifest
+        from llm4marl.pipeline.teacher import aggregate
+
+        if not self.pending or self.per_iteration <= 0:
+            return 0
+        ranked = sorted(self.pending.items(), key=lambda kv: (-kv[1][0], kv[0]))[: self.per_iteration]
+        self.pending = {}
+        if self._teacher is None:
+            self._teacher = teacher_from_manifest(self.store, self.teacher_id)
+        results = label_contexts(self.store, self._teacher, [(cid, texts, opts) for cid, (_, texts, opts) in ranked])
+        for result in results:
+            per_agent: dict[int, list] = {}
+            for lab in result.labels:
+                per_agent.setdefault(lab.agent, []).append(lab)
+            for agent, labs in per_agent.items():
+                labs.sort(key=lambda lab: lab.round)
+                table[(result.context_id, agent)] = (labs[0].options, aggregate([lab.probs for lab in labs], self.how))
+        return len(results)
 
 
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",

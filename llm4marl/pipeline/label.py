@@ -225,8 +225,10 @@ def label(
         todo = todo[: max(0, config.limit - len(done))]
     with dataset.locked() as manifest:
         teachers = manifest.setdefault("teachers", {})
-        entry = teachers.setdefault(tid, {**spec_dict(spec), "prompt_source": template.source,
-                                          "created_at": now_iso()})
+        entry = teachers.setdefault(tid, {
+            **spec_dict(spec), "prompt_source": template.source, "created_at": now_iso(),
+            "backend": config.backend, "model_path": None if model_path is None else str(Path(model_path).resolve()),
+            "base_url": config.base_url, "model_name": config.model_name, "n_ctx": config.n_ctx})
         entry["aggregate"] = config.aggregate
     calls = labelled = invalid = 0
     if todo:
@@ -234,35 +236,73 @@ def label(
             backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
         teacher = Teacher(backend, template, spec, task)
         _check_prompt_lengths(teacher, contexts, todo, spec)
-        batch: list[ContextLabel] = []
-        texts = {cid: contexts[cid][0] for cid in todo}
-
-        def flush() -> None:
-            nonlocal batch
-            if not batch:
-                return
-            label_table, call_table = _tables(batch, texts, spec)
-            name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
-            dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
-            dataset.write_part(LABELS, name, label_table, {
-                "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
-                "invalid_contexts": sum(not c.valid for c in batch)})
-            batch = []
-
-        for count, cid in enumerate(todo, start=1):
-            ctx_texts, ctx_options = contexts[cid]
-            result = teacher.label(cid, ctx_texts, ctx_options)
-            batch.append(result)
-            calls += len(result.calls)
-            labelled += 1
-            invalid += not result.valid
-            if len(batch) >= config.batch_contexts:
-                flush()
-            if on_progress is not None:
-                on_progress(count, len(todo), calls)
-        flush()
+        results = label_contexts(dataset, teacher, [(cid, *contexts[cid]) for cid in todo],
+                                 config.batch_contexts, on_progress)
+        labelled, invalid = len(results), sum(not r.valid for r in results)
+        calls = sum(len(r.calls) for r in results)
     return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls,
                        time.perf_counter() - started, dataset.manifest)
+
+
+def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, list[str], list[tuple[str, ...]]]],
+                   batch_contexts: int = 8, on_progress: Callable[[int, int, int], None] | None = None,
+                   ) -> list[ContextLabel]:
+    """Label ``items`` ((context_id, texts, options)) and write them in atomic batches."""
+    spec, tid = teacher.spec, teacher.spec.teacher_id
+    texts = {cid: t for cid, t, _ in items}
+    batch: list[ContextLabel] = []
+    results: list[ContextLabel] = []
+    calls = 0
+
+    def flush() -> None:
+        nonlocal batch
+        if not batch:
+            return
+        label_table, call_table = _tables(batch, texts, spec)
+        name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
+        dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
+        dataset.write_part(LABELS, name, label_table, {
+            "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
+            "invalid_contexts": sum(not c.valid for c in batch)})
+        batch = []
+
+    for count, (cid, ctx_texts, ctx_options) in enumerate(items, start=1):
+        result = teacher.label(cid, ctx_texts, ctx_options)
+        batch.append(result)
+        results.append(result)
+        calls += len(result.calls)
+        if len(batch) >= batch_contexts:
+            flush()
+        if on_progress is not None:
+            on_progress(count, len(items), calls)
+    flush()
+    return results
+
+
+def teacher_from_manifest(dataset: Dataset, teacher_id: str) -> Teacher:
+    """Rebuild the teacher a dataset was labelled with (model, template, every setting), to label
+    new situations the same way. Fails clearly if the model or template is no longer there or is
+    not the same file."""
+    entry = dataset.manifest.get("teachers", {}).get(teacher_id)
+    if entry is None:
+        raise UserError(f"{dataset.root} has no teacher {teacher_id}.")
+    template = load_template(entry["prompt_source"].removeprefix("builtin:"))
+    if template.sha256 != entry["prompt_sha256"]:
+        raise UserError(f"the template {entry['prompt_source']} changed since {dataset.root} was labelled; "
+                        "new labels would not match the old ones (use --no-refresh).")
+    backend: Backend
+    if entry.get("backend", "llama") == "openai":
+        backend = OpenAIBackend(entry["base_url"], entry.get("model_name"), n_ctx=entry.get("n_ctx", DEFAULT_N_CTX))
+    else:
+        path = entry.get("model_path")
+        backend = LlamaCppBackend(None if path is None else Path(path), n_ctx=entry.get("n_ctx", DEFAULT_N_CTX))
+    keys = set(TeacherSpec.__dataclass_fields__)
+    spec = TeacherSpec(**{k: v for k, v in entry.items() if k in keys})
+    if spec.teacher_id != teacher_id or backend.sha256 != spec.model_sha256:
+        raise UserError(f"the model or settings behind teacher {teacher_id} are not the ones available now "
+                        f"({backend.name}); new labels would not match (use --no-refresh).")
+    family = resolve(dataset.manifest["env"]["id"]).family
+    return Teacher(backend, template, spec, task_for(family, dataset.manifest["env"]["kwargs"]))
 
 
 def _check_prompt_lengths(teacher: Teacher, contexts: dict, todo: list[str], spec: TeacherSpec) -> None:
@@ -282,20 +322,25 @@ def _check_prompt_lengths(teacher: Teacher, contexts: dict, todo: list[str], spe
                         "shorter --prompt template.")
 
 
-def teacher_distributions(dataset: Dataset, teacher_id: str | None = None,
-                          how: str | None = None) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
-    """(context_id, agent) -> (options, probabilities) of one teacher, aggregated over debate
-    rounds (``how``: last | mean; default: what the label run chose). With one teacher in the
-    dataset ``teacher_id`` may be omitted."""
+def resolve_teacher_id(dataset: Dataset, teacher_id: str | None) -> str:
     teachers = dataset.manifest.get("teachers", {})
     if teacher_id is None:
         if len(teachers) != 1:
             raise UserError(f"{dataset.root} has {len(teachers)} teachers ({', '.join(teachers) or 'none'}); "
                             "name one (--teacher-id).")
-        teacher_id = next(iter(teachers))
+        return next(iter(teachers))
     if teacher_id not in teachers:
         raise UserError(f"{dataset.root} has no teacher {teacher_id}; it has: {', '.join(teachers) or 'none'}.")
-    how = how or teachers[teacher_id].get("aggregate", "last")
+    return teacher_id
+
+
+def teacher_distributions(dataset: Dataset, teacher_id: str | None = None,
+                          how: str | None = None) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
+    """(context_id, agent) -> (options, probabilities) of one teacher, aggregated over debate
+    rounds (``how``: last | mean; default: what the label run chose). With one teacher in the
+    dataset ``teacher_id`` may be omitted."""
+    teacher_id = resolve_teacher_id(dataset, teacher_id)
+    how = how or dataset.manifest["teachers"][teacher_id].get("aggregate", "last")
     rounds: dict[tuple[str, int], dict[int, tuple[tuple[str, ...], list[float]]]] = {}
     for path in dataset.part_paths(LABELS):
         m = LABEL_PART_RE.match(path.name)

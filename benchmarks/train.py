@@ -1,0 +1,104 @@
+"""Benchmark: trainer throughput with and without the teacher, and a first sample-efficiency look.
+
+    python benchmarks/train.py speed --labels DATA            # env-steps/s: no teacher, labels, uniform, oracle
+    python benchmarks/train.py curves --labels DATA --steps 300000 --seeds 0 1 2 --out runs/bench
+
+``speed`` runs a few iterations of each teacher on RedBlueDoors-6x6 with 2 agents in one process,
+alternating, and prints env-steps/s and the overhead against no teacher (goal: >= 2,500 env-steps/s
+without it, overhead <= 15 % with warm labels, i.e. ``refresh`` off). ``curves`` trains each
+teacher for ``--steps`` env steps per seed and prints success rate against env steps and the steps
+to 90 % success (median over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
+
+TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
+            "uniform": {"teacher": "uniform"}, "oracle": {"teacher": "oracle"}}
+
+
+def speed(args: argparse.Namespace) -> None:
+    tmp = Path(tempfile.mkdtemp())
+    trainers = {}
+    for name, kw in TEACHERS.items():
+        if name == "labels" and args.labels is None:
+            continue
+        cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp / name, labels=args.labels if name == "labels" else None,
+                          refresh=False, anneal_steps=10**9, total_steps=10**9, **kw)
+        trainers[name] = Trainer(cfg)
+    rates: dict[str, list[float]] = {n: [] for n in trainers}
+    for _ in range(args.iterations):  # alternate, so machine noise hits every teacher alike
+        for name, trainer in trainers.items():
+            rates[name].append(trainer.iteration()["sps"])
+    base = float(np.median(rates["none"][1:]))
+    print(f"RedBlueDoors-6x6, 2 agents, 16 envs x 128 steps, {args.iterations} iterations each (first dropped)")
+    for name, values in rates.items():
+        r = float(np.median(values[1:]))
+        extra = "" if name == "none" else f"   overhead {100 * (base / r - 1):+.0f} %"
+        print(f"  teacher {name:<8} {r:>7,.0f} env-steps/s{extra}")
+
+
+def steps_to(rows: list[dict], level: float) -> float:
+    for row in rows:
+        if not math.isnan(row["success_rate"]) and row["success_rate"] >= level:
+            return row["env_steps"]
+    return math.nan
+
+
+def curves(args: argparse.Namespace) -> None:
+    results = {}
+    for name in args.teachers:
+        kw = TEACHERS[name]
+        for seed in args.seeds:
+            out = args.out / f"{name}-s{seed}"
+            if not (out / METRICS).exists():
+                cfg = TrainConfig(env="RedBlueDoors-6x6", out=out, labels=args.labels if name == "labels" else None,
+                                  total_steps=args.steps, anneal_steps=args.anneal, seed=seed, refresh=args.refresh,
+                                  eval_every=10**6, **kw)
+                train(cfg)
+            rows = pq.read_table(out / METRICS).to_pylist()
+            results.setdefault(name, []).append(rows)
+    summary = {}
+    print(f"RedBlueDoors-6x6, {args.steps:,} env steps per run, seeds {args.seeds}, anneal {args.anneal:,}")
+    print(f"{'teacher':<10}{'steps to 50%':>14}{'steps to 90%':>14}{'final success':>15}   per seed (90%)")
+    for name, runs in results.items():
+        s50 = [steps_to(r, 0.5) for r in runs]
+        s90 = [steps_to(r, 0.9) for r in runs]
+        final = [float(np.nanmean([x["success_rate"] for x in r[-5:]])) for r in runs]
+        med = lambda xs: float(np.median([x if not math.isnan(x) else math.inf for x in xs]))  # noqa: E731
+        summary[name] = {"steps_to_50": s50, "steps_to_90": s90, "final_success": final}
+        print(f"{name:<10}{med(s50):>14,.0f}{med(s90):>14,.0f}{np.mean(final):>15.2f}   "
+              + ", ".join("never" if math.isnan(x) else f"{x:,.0f}" for x in s90))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("speed")
+    s.add_argument("--labels", type=Path, default=None)
+    s.add_argument("--iterations", type=int, default=4)
+    c = sub.add_parser("curves")
+    c.add_argument("--labels", type=Path, default=None)
+    c.add_argument("--steps", type=int, default=300_000)
+    c.add_argument("--anneal", type=int, default=150_000)
+    c.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    c.add_argument("--teachers", nargs="+", default=["none", "labels", "uniform", "oracle"])
+    c.add_argument("--refresh", action="store_true", help="label new situations during training (slower)")
+    c.add_argument("--out", type=Path, default=Path("runs/bench"))
+    args = parser.parse_args()
+    speed(args) if args.what == "speed" else curves(args)
+
+
+if __name__ == "__main__":
+    main()
