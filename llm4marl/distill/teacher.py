@@ -65,8 +65,8 @@ class TeacherPolicy:
             return None
         options, probs = found
         out = np.zeros(N_ACTIONS, dtype=np.float32)
-        for option, p in zip(options, probs, strict=True):
-            if p > 0:
-                out[tracker.skill_action(a, option)] += p
+        live = [(o, p) for o, p in zip(options, probs, strict=True) if p > 0]
+        for action, (_, p) in zip(tracker.skill_actions(a, [o for o, _ in live]), live, strict=True):
+            out[action] += p
         total = out.sum()
         return out / total if total > 0 else None

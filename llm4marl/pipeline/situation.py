@@ -17,7 +17,7 @@ from llm4marl.envs.registry import resolve
 from llm4marl.pipeline import text as textmod
 from llm4marl.pipeline.options import admissible, parse
 from llm4marl.pipeline.oracle import chooser_for
-from llm4marl.pipeline.skills import skill_action
+from llm4marl.pipeline.skills import skill_actions
 
 _CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
 
@@ -120,9 +120,13 @@ class SituationTracker:
     # -- acting -----------------------------------------------------------------------------------
     def skill_action(self, a: int, option: str) -> int:
         """Agent ``a``'s primitive action under ``option`` (an option string) right now."""
+        return self.skill_actions(a, (option,))[0]
+
+    def skill_actions(self, a: int, options: tuple[str, ...] | list[str]) -> list[int]:
+        """Agent ``a``'s primitive action under each of ``options``, right now."""
         world = self.env.world
         pos = np.asarray(world.agent_states.pos)
         occupied = np.zeros((world.width, world.height), dtype=np.bool_)
         occupied[pos[:, 0], pos[:, 1]] = True
-        return skill_action(parse(option), self.memory.maps[a], pos[a], int(world.agent_states.dir[a]),
-                            occupied, self.memory.seen_at[a])
+        return skill_actions([parse(o) for o in options], self.memory.maps[a], pos[a],
+                             int(world.agent_states.dir[a]), occupied, self.memory.seen_at[a])

@@ -120,10 +120,14 @@ def _explore(passable: np.ndarray, memory: np.ndarray, seen_at: np.ndarray | Non
         types = memory[..., 0]
         blocking = ((types == DOOR) & (memory[..., 2] != OPEN)) | (types == KEY) | (types == BALL) | (types == BOX)
         blocking &= seen_at < seen_at.max()  # not in view right now
-        for last in np.unique(seen_at[blocking])[:4]:
-            action = approach(passable, blocking & (seen_at == last), x, y, d)
+        for _ in range(4):  # the oldest first; skip the unreachable
+            if not blocking.any():
+                break
+            oldest = blocking & (seen_at == seen_at[blocking].min())
+            action = approach(passable, oldest, x, y, d)
             if action >= 0:
                 return int(action)
+            blocking &= ~oldest
     return LEFT
 
 
@@ -134,29 +138,54 @@ def skill_action(
     """The primitive action of ``option`` for an agent at ``pos`` facing ``direction`` whose
     remembered map is ``memory`` (width x height x 3); ``occupied`` marks cells holding agents;
     ``seen_at`` (width x height), when given, the step each cell was last in view."""
+    return skill_actions([option], memory, pos, direction, occupied, seen_at)[0]
+
+
+_DONE = {GO_TO: NOOP, PICK_UP: PICKUP, OPEN_VERB: TOGGLE}
+
+
+def skill_actions(
+    options: list[Option], memory: np.ndarray, pos: tuple[int, int], direction: int, occupied: np.ndarray,
+    seen_at: np.ndarray | None = None,
+) -> list[int]:
+    """:func:`skill_action` of several options at once (the teacher needs every admissible one):
+    the walkable map is built once, and options on the same object (go to / pick up / open X) share
+    one search."""
     x, y = int(pos[0]), int(pos[1])
     d = int(direction)
-    verb = option.verb
-    if verb == WAIT:
-        return NOOP
-    passable = walkable(memory)
-    passable[x, y] = True
-    if verb == EXPLORE:
-        return _explore(passable, memory, seen_at, x, y, d)
-    if verb == DROP:
-        targets = drop_cells(memory, occupied)
-        targets[x, y] = False
-        done_action = DROP_ACTION
-    else:
-        t, c = option.target  # type: ignore[misc]
-        targets = (memory[..., 0] == t) & (memory[..., 1] == c)
-        done_action = {GO_TO: NOOP, PICK_UP: PICKUP, OPEN_VERB: TOGGLE}[verb]
-    action = approach(passable, targets, x, y, d)
-    if action == ARRIVED:
-        return done_action
-    if action == UNREACHABLE:
-        return _explore(passable, memory, seen_at, x, y, d)
-    return int(action)
+    passable = None
+    approached: dict[object, int] = {}
+    explore: int | None = None
+    out = []
+    for option in options:
+        verb = option.verb
+        if verb == WAIT:
+            out.append(NOOP)
+            continue
+        if passable is None:
+            passable = walkable(memory)
+            passable[x, y] = True
+        if verb != EXPLORE:
+            key = DROP if verb == DROP else option.target
+            action = approached.get(key)
+            if action is None:
+                if verb == DROP:
+                    targets = drop_cells(memory, occupied)
+                    targets[x, y] = False
+                else:
+                    t, c = option.target  # type: ignore[misc]
+                    targets = (memory[..., 0] == t) & (memory[..., 1] == c)
+                action = approached[key] = int(approach(passable, targets, x, y, d))
+            if action == ARRIVED:
+                out.append(DROP_ACTION if verb == DROP else _DONE[verb])
+                continue
+            if action != UNREACHABLE:
+                out.append(action)
+                continue
+        if explore is None:
+            explore = _explore(passable, memory, seen_at, x, y, d)
+        out.append(explore)
+    return out
 
 
 def skill_done(option: Option, before: tuple | None, after: tuple | None, action: int) -> bool:
