@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from llm4marl.datasets.store import Dataset, atomic_write_bytes, atomic_write_parquet
+from llm4marl.datasets.store import Dataset, atomic_write, atomic_write_bytes, atomic_write_parquet
 from llm4marl.distill.losses import (
     RunningNorm,
     clipped_value_loss,
@@ -365,9 +365,7 @@ class Trainer:
             "value_norm": self.value_norm.state_dict(), "torch_rng": torch.get_rng_state(),
             "iteration": self.iteration_done, "env_steps": self.env_steps, "config": self.config.to_json(),
         }
-        tmp = path.with_suffix(".pt.tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: torch.save(state, tmp))
 
     def save_envs(self, path: Path) -> None:
         """What resuming needs besides the networks: each env's episode so far (its reset seed and
