@@ -7,7 +7,8 @@
 alternating, and prints env-steps/s and the overhead against no teacher (goal: >= 2,500 env-steps/s
 without it, overhead <= 15 % with warm labels, i.e. ``refresh`` off). ``curves`` trains each
 teacher for ``--steps`` env steps per seed and prints success rate against env steps and the steps
-to 90 % success (median over seeds).
+to 90 % success (median over seeds; success smoothed over 5 iterations), the final success (last
+10 iterations) and the mean success over training (an area-under-the-curve).
 """
 
 from __future__ import annotations
@@ -48,10 +49,17 @@ def speed(args: argparse.Namespace) -> None:
         print(f"  teacher {name:<8} {r:>7,.0f} env-steps/s{extra}")
 
 
+SMOOTH = 5  # iterations: one iteration holds few episodes early on, so a single one is noise
+
+
 def steps_to(rows: list[dict], level: float) -> float:
-    for row in rows:
-        if not math.isnan(row["success_rate"]) and row["success_rate"] >= level:
-            return row["env_steps"]
+    """Env steps at which the success rate, averaged over the last SMOOTH iterations, first
+    reaches ``level``."""
+    rates = [row["success_rate"] for row in rows]
+    for i in range(SMOOTH - 1, len(rows)):
+        window = [r for r in rates[i - SMOOTH + 1 : i + 1] if not math.isnan(r)]
+        if window and sum(window) / len(window) >= level:
+            return rows[i]["env_steps"]
     return math.nan
 
 
@@ -70,14 +78,16 @@ def curves(args: argparse.Namespace) -> None:
             results.setdefault(name, []).append(rows)
     summary = {}
     print(f"RedBlueDoors-6x6, {args.steps:,} env steps per run, seeds {args.seeds}, anneal {args.anneal:,}")
-    print(f"{'teacher':<10}{'steps to 50%':>14}{'steps to 90%':>14}{'final success':>15}   per seed (90%)")
+    print(f"{'teacher':<10}{'steps to 50%':>14}{'steps to 90%':>14}{'final success':>15}{'mean success':>14}"
+          "   per seed (90%)")
     for name, runs in results.items():
         s50 = [steps_to(r, 0.5) for r in runs]
         s90 = [steps_to(r, 0.9) for r in runs]
-        final = [float(np.nanmean([x["success_rate"] for x in r[-5:]])) for r in runs]
+        final = [float(np.nanmean([x["success_rate"] for x in r[-10:]])) for r in runs]
+        mean = [float(np.nanmean([x["success_rate"] for x in r])) for r in runs]
         med = lambda xs: float(np.median([x if not math.isnan(x) else math.inf for x in xs]))  # noqa: E731
-        summary[name] = {"steps_to_50": s50, "steps_to_90": s90, "final_success": final}
-        print(f"{name:<10}{med(s50):>14,.0f}{med(s90):>14,.0f}{np.mean(final):>15.2f}   "
+        summary[name] = {"steps_to_50": s50, "steps_to_90": s90, "final_success": final, "mean_success": mean}
+        print(f"{name:<10}{med(s50):>14,.0f}{med(s90):>14,.0f}{np.mean(final):>15.2f}{np.mean(mean):>14.2f}   "
               + ", ".join("never" if math.isnan(x) else f"{x:,.0f}" for x in s90))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
 
