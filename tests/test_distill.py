@@ -121,8 +121,18 @@ def test_teacher_sources():
 TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 2, "eval_every": 2, "eval_episodes": 2}
 
 
-def test_tiny_training_run_from_real_labels(labelled, tmp_path: Path):
-    result = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", labels=labelled,
+@pytest.fixture()
+def store(labelled: Path, tmp_path: Path) -> Path:
+    """A private copy of the labelled dataset: training with refresh appends to its store."""
+    import shutil
+
+    copy = tmp_path / "store"
+    shutil.copytree(labelled, copy)
+    return copy
+
+
+def test_tiny_training_run_from_real_labels(store, tmp_path: Path):
+    result = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", labels=store,
                                total_steps=2 * 32 * 3, anneal_steps=1000, **TINY))
     assert result.iterations == 3
     metrics = pq.read_table(tmp_path / "run" / METRICS).to_pylist()
@@ -192,13 +202,9 @@ def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatc
     assert len(pq.read_table(run / METRICS)) == 1
 
 
-def test_refresh_adds_labels_that_a_second_run_finds(labelled, tmp_path: Path):
-    import shutil
-
+def test_refresh_adds_labels_that_a_second_run_finds(store, tmp_path: Path):
     from llm4marl.datasets.store import Dataset
 
-    store = tmp_path / "store"
-    shutil.copytree(labelled, store)
     before = Dataset.open(store).manifest["counts"]["labels_rows"]
     first = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "a", labels=store, total_steps=2 * 32 * 2,
                               refresh_contexts=3, anneal_steps=10_000, **TINY))
