@@ -248,7 +248,7 @@ class Trainer:
                 self.history[e][1].append(step_actions)
                 obs, rewards, _, _, infos = env.step(step_actions)
                 self.obs[e] = obs
-                reward = float(np.mean(list(rewards.values()))) if rewards else 0.0
+                reward = sum(rewards.values()) / len(rewards) if rewards else 0.0
                 for name in live:
                     buf["rew"][t, e * self.n_agents + env.agent_index[name]] = rewards[name]
                 self.ep_return[e] += reward

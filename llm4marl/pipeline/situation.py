@@ -126,7 +126,11 @@ class SituationTracker:
         """Agent ``a``'s primitive action under each of ``options``, right now."""
         world = self.env.world
         pos = np.asarray(world.agent_states.pos)
-        occupied = np.zeros((world.width, world.height), dtype=np.bool_)
-        occupied[pos[:, 0], pos[:, 1]] = True
+
+        def occupied() -> np.ndarray:
+            cells = np.zeros((world.width, world.height), dtype=np.bool_)
+            cells[pos[:, 0], pos[:, 1]] = True
+            return cells
+
         return skill_actions([parse(o) for o in options], self.memory.maps[a], pos[a],
                              int(world.agent_states.dir[a]), occupied, self.memory.seen_at[a])

@@ -17,6 +17,8 @@ deterministic: pi_k(a|s) is one-hot on :func:`skill_action`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numba as nb
 import numpy as np
 from multigrid.core.actions import Action
@@ -92,6 +94,17 @@ def approach(passable, targets, px, py, d):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
+def object_cells(memory, t, c):  # pragma: no cover - compiled
+    """Cells remembered to hold an object of type ``t`` and colour ``c``."""
+    width, height = memory.shape[0], memory.shape[1]
+    out = np.zeros((width, height), dtype=np.bool_)
+    for x in range(width):
+        for y in range(height):
+            out[x, y] = memory[x, y, 0] == t and memory[x, y, 1] == c
+    return out
+
+
+@nb.njit(cache=True)
 def drop_cells(memory, occupied):  # pragma: no cover - compiled
     """Empty remembered cells with no agent and no door beside them."""
     width, height = memory.shape[0], memory.shape[1]
@@ -109,26 +122,49 @@ def drop_cells(memory, occupied):  # pragma: no cover - compiled
     return out
 
 
-def _explore(passable: np.ndarray, memory: np.ndarray, seen_at: np.ndarray | None,
-             x: int, y: int, d: int) -> int:
-    action = approach(passable, memory[..., 0] == UNSEEN, x, y, d)
-    if action >= 0:
-        return int(action)
+@nb.njit(cache=True)
+def _explore_kernel(passable, memory, seen_at, use_seen, x, y, d):  # pragma: no cover - compiled
+    width, height = passable.shape
+    unseen = np.zeros((width, height), dtype=np.bool_)
+    for i in range(width):
+        for j in range(height):
+            unseen[i, j] = memory[i, j, 0] == UNSEEN
+    action = approach(passable, unseen, x, y, d)
+    if action >= 0 or not use_seen:
+        return action if action >= 0 else 0
     # Nothing unseen within reach, but what is remembered may be stale (a door another agent has
     # opened, a key it has taken away): go and look again at what blocks the way, oldest first.
-    if seen_at is not None:
-        types = memory[..., 0]
-        blocking = ((types == DOOR) & (memory[..., 2] != OPEN)) | (types == KEY) | (types == BALL) | (types == BOX)
-        blocking &= seen_at < seen_at.max()  # not in view right now
-        for _ in range(4):  # the oldest first; skip the unreachable
-            if not blocking.any():
-                break
-            oldest = blocking & (seen_at == seen_at[blocking].min())
-            action = approach(passable, oldest, x, y, d)
-            if action >= 0:
-                return int(action)
-            blocking &= ~oldest
-    return LEFT
+    now = seen_at.max()
+    blocking = np.zeros((width, height), dtype=np.bool_)
+    for i in range(width):
+        for j in range(height):
+            t = memory[i, j, 0]
+            shut = t == DOOR and memory[i, j, 2] != OPEN
+            blocking[i, j] = (shut or t == KEY or t == BALL or t == BOX) and seen_at[i, j] < now
+    for _ in range(4):  # the oldest first; skip the unreachable
+        oldest_time = now
+        for i in range(width):
+            for j in range(height):
+                if blocking[i, j] and seen_at[i, j] < oldest_time:
+                    oldest_time = seen_at[i, j]
+        if oldest_time == now:
+            break
+        oldest = blocking & (seen_at == oldest_time)
+        action = approach(passable, oldest, x, y, d)
+        if action >= 0:
+            return action
+        blocking &= ~oldest
+    return 0  # LEFT: turn and look
+
+
+_NO_SEEN = np.zeros((1, 1), dtype=np.int64)
+
+
+def _explore(passable: np.ndarray, memory: np.ndarray, seen_at: np.ndarray | None,
+             x: int, y: int, d: int) -> int:
+    if seen_at is None:
+        return int(_explore_kernel(passable, memory, _NO_SEEN, False, x, y, d))
+    return int(_explore_kernel(passable, memory, seen_at, True, x, y, d))
 
 
 def skill_action(
@@ -145,12 +181,12 @@ _DONE = {GO_TO: NOOP, PICK_UP: PICKUP, OPEN_VERB: TOGGLE}
 
 
 def skill_actions(
-    options: list[Option], memory: np.ndarray, pos: tuple[int, int], direction: int, occupied: np.ndarray,
-    seen_at: np.ndarray | None = None,
+    options: list[Option], memory: np.ndarray, pos: tuple[int, int], direction: int,
+    occupied: np.ndarray | Callable[[], np.ndarray], seen_at: np.ndarray | None = None,
 ) -> list[int]:
     """:func:`skill_action` of several options at once (the teacher needs every admissible one):
     the walkable map is built once, and options on the same object (go to / pick up / open X) share
-    one search."""
+    one search. ``occupied`` may be a function, called only if an option needs it (drop)."""
     x, y = int(pos[0]), int(pos[1])
     d = int(direction)
     passable = None
@@ -170,11 +206,11 @@ def skill_actions(
             action = approached.get(key)
             if action is None:
                 if verb == DROP:
-                    targets = drop_cells(memory, occupied)
+                    targets = drop_cells(memory, occupied() if callable(occupied) else occupied)
                     targets[x, y] = False
                 else:
                     t, c = option.target  # type: ignore[misc]
-                    targets = (memory[..., 0] == t) & (memory[..., 1] == c)
+                    targets = object_cells(memory, t, c)
                 action = approached[key] = int(approach(passable, targets, x, y, d))
             if action == ARRIVED:
                 out.append(DROP_ACTION if verb == DROP else _DONE[verb])
