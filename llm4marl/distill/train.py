@@ -117,7 +117,7 @@ def _check(config: TrainConfig) -> None:
         parse_teacher(config.teacher)
 
 
-def _load_labels(config: TrainConfig, env_id: str):  # type: ignore[no-untyped-def]
+def _load_labels(config: TrainConfig, env_id: str) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
     from llm4marl.pipeline.label import teacher_distributions
 
     if config.labels is None:

@@ -133,7 +133,8 @@ class Teacher:
     def __init__(self, backend: Backend, template: Template, spec: TeacherSpec, task: str) -> None:
         spec.check()
         if spec.mode == "score" and not backend.can_score:
-            backend.score("", [])  # raises the backend's own explanation
+            raise UserError(f"score mode needs log-probabilities, which {backend.name} (an HTTP backend) does not "
+                            "return; use --mode sample.")
         self.backend, self.template, self.spec, self.task = backend, template, spec, task
 
     def prompt(self, observation: str, agent: int, options: tuple[str, ...], debate: str) -> str:
