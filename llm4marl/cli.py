@@ -25,7 +25,7 @@ from llm4marl.errors import UserError
 
 app = typer.Typer(
     name="llm4marl",
-    help="An LLM as a policy prior for multi-agent RL: collect | label | train | eval.",
+    help="An LLM as a policy prior for multi-agent RL: collect | label | train | eval | report.",
     no_args_is_help=True,
     add_completion=False,
     rich_markup_mode="rich",
@@ -163,7 +163,8 @@ def label(
     prompt: Annotated[str, typer.Option(help="Template: kshot | zeroshot | options | cot, or a file.")] = "kshot",
     mode: Annotated[str, typer.Option(help="score (exact option likelihoods) | sample (parse N replies).")] = "score",
     rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
-    aggregate: Annotated[str, typer.Option(help="Teacher = last round | mean over rounds.")] = "last",
+    aggregate: Annotated[str, typer.Option(
+        help="Teacher = last round | mean over rounds | first round (no debate).")] = "last",
     length_norm: Annotated[bool, typer.Option("--length-norm/--no-length-norm",
                                               help="score: per-token likelihood.")] = True,
     order_average: Annotated[int, typer.Option(help="score: rotations of listed options averaged.")] = 1,
@@ -174,7 +175,7 @@ def label(
     shard: Annotated[str, typer.Option(help="i/n: label only shard i of n.")] = "0/1",
     n_ctx: Annotated[int, typer.Option(help="Context window in tokens.")] = 2048,
     threads: Annotated[int | None, typer.Option(help="llama.cpp threads (default: all cores).")] = None,
-    limit: Annotated[int | None, typer.Option(help="Label at most this many contexts.")] = None,
+    limit: Annotated[int | None, typer.Option(help="Label at most this many contexts (the most visited).")] = None,
 ) -> None:
     """Ask the LLM what each agent should do in every distinct situation (stage two).
 
@@ -287,10 +288,20 @@ def train(
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
     seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
+    refresh: Annotated[bool | None, typer.Option(
+        "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
+    aggregate: Annotated[str | None, typer.Option(
+        help="The labels' debate rounds: last | mean | first (= no debate); default: the label run's.")] = None,
+    label: Annotated[str | None, typer.Option(help="The run's group name in reports (default: e.g. MAPPO+labels).")
+                     ] = None,
     config: Annotated[Path | None, typer.Option(help="A TOML file of these settings; flags override it.")] = None,
     resume: Annotated[Path | None, typer.Option(help="Continue the run in this directory.")] = None,
 ) -> None:
-    """Train MAPPO with a KL term toward the teacher, annealed to zero (stage three)."""
+    """Train MAPPO with a KL term toward the teacher, annealed to zero (stage three).
+
+    Writes RUN/config.json, RUN/metrics.parquet (one row per iteration) and checkpoints; Ctrl-C
+    keeps the last iteration, and --resume RUN continues exactly where it stopped.
+    """
     import tomllib
 
     from llm4marl.distill.train import TrainConfig
@@ -303,7 +314,8 @@ def train(
         except (OSError, tomllib.TOMLDecodeError) as e:
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
-             "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed}
+             "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
+             "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if resume is not None:
         settings.setdefault("env", "-")
@@ -339,6 +351,110 @@ def train(
     console.print(f"[green]trained[/] {result.iterations} iterations ({result.env_steps:,} env steps) in "
                   f"{result.seconds:.0f}s into {result.out}; last eval success "
                   f"{last.get('eval_success_rate', float('nan')):.2f}.")
+
+
+@app.command("eval", epilog="""Examples:
+
+  llm4marl eval runs/llm                                     (the trained policy, greedy and sampled, 100 episodes)
+
+  llm4marl eval runs/llm --checkpoint best --episodes 200 --seed 7
+
+  llm4marl eval --teacher data/rbd --out runs/teacher        (the LLM teacher alone, acting with pi_T)
+
+  llm4marl eval --env RedBlueDoors-6x6 --teacher uniform --out runs/uniform-alone
+
+  llm4marl eval --env RedBlueDoors-6x6 --oracle --out runs/oracle-alone   (the scripted chooser of stage one)
+""")
+@_user_errors
+def evaluate(
+    run: Annotated[Path | None, typer.Argument(help="A training run directory (writes RUN/eval.json).")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes per mode.")] = 100,
+    seed: Annotated[int, typer.Option("--seed", "-s", help="First episode seed (then seed+1, ...).")] = 20_000,
+    checkpoint: Annotated[str, typer.Option(help="latest | best (by training's greedy eval).")] = "latest",
+    teacher: Annotated[str | None, typer.Option(
+        help="The teacher alone: a labelled dataset DIR, or uniform | oracle | oracle:P (with --env).")] = None,
+    oracle: Annotated[bool, typer.Option("--oracle", help="Evaluate the scripted chooser (with --env).")] = False,
+    env: Annotated[str | None, typer.Option("--env", "-e", help="Env id, for --teacher CONTROL and --oracle.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Where eval.json goes (--teacher, --oracle).")] = None,
+) -> None:
+    """Evaluate a trained policy, the teacher alone, or the scripted chooser on fixed seeds.
+
+    Prints a table and writes eval.json (success rate with its 95 % interval, mean return, episode
+    length; greedy and sampled), which `llm4marl report` reads.
+    """
+    from llm4marl.distill import evaluate as ev
+
+    if sum(x is not None and x is not False for x in (run, teacher, oracle or None)) != 1:
+        raise UserError("eval takes one of: a RUN directory, --teacher DATA|CONTROL, or --oracle.")
+    if run is not None:
+        results = ev.evaluate_run(run, episodes, seed, checkpoint)
+        where = run / ev.EVAL_FILE
+    else:
+        if out is None:
+            raise UserError("--teacher and --oracle need --out DIR (where eval.json goes).")
+        if teacher is not None and Path(teacher).is_dir():
+            from llm4marl.datasets.store import Dataset
+
+            env_id = Dataset.open(Path(teacher)).manifest["env"]["id"]
+            results = ev.evaluate_teacher(env_id, Path(teacher), "labels", episodes, seed)
+            meta = {"teacher": teacher}
+        elif env is None:
+            raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle, oracle:P) and "
+                            f"--oracle need --env." if teacher else "--oracle needs --env.")
+        elif teacher is not None:
+            results = ev.evaluate_teacher(env, None, teacher, episodes, seed)
+            meta = {"teacher": teacher}
+        else:
+            results = ev.evaluate_oracle(env, episodes, seed)
+            meta = {"oracle": True}
+        where = out / ev.EVAL_FILE
+        ev.save_results(where, results, meta)
+    table = Table(title=f"{results[0].label} on {results[0].env} ({episodes} episodes from seed {seed})",
+                  box=None, header_style="bold")
+    for col in ("mode", "success rate", "95 % interval", "mean return", "episode length"):
+        table.add_column(col, justify="left" if col == "mode" else "right")
+    for r in results:
+        lo, hi = r.success_ci95
+        table.add_row(r.mode, f"{r.success_rate:.3f}", f"[{lo:.3f}, {hi:.3f}]", f"{r.mean_return:.4f}",
+                      f"{r.episode_length:.1f}")
+    console.print(table)
+    for r in results:
+        if r.extra and r.extra.get("unlabelled_steps", 0) > 0:
+            console.print(f"[dim]{r.mode}: {r.extra['unlabelled_steps']:.1%} of the steps met a situation the "
+                          f"store has no label for; those acted uniformly over the admissible options.[/]")
+    console.print(f"wrote {where}")
+
+
+@app.command(epilog="""Examples:
+
+  llm4marl report runs/mappo-s* runs/llm-s* --out reports/rbd
+
+  llm4marl report runs/*/ runs/teacher --out reports/all --title "RedBlueDoors-6x6, 500k steps"
+""")
+@_user_errors
+def report(
+    runs: Annotated[list[Path], typer.Argument(help="Run directories (training runs and eval-only directories).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Where report.md, report.json and the PNGs go.")],
+    title: Annotated[str, typer.Option(help="The report's heading.")] = "llm4marl report",
+) -> None:
+    """Compare runs grouped by their config label: a markdown + JSON table and PNG learning curves."""
+    from llm4marl.distill.report import cell
+    from llm4marl.distill.report import report as make_report
+
+    result = make_report(runs, out, title)
+    shown = (("seeds", "seeds"), ("norm. AULC", "normalised_aulc"), ("steps to 90 %", "steps_to_90"),
+             ("final train success", "final_success"), ("eval success", "eval_success_greedy"),
+             ("eval return", "eval_return_greedy"))  # the rest is in report.md
+    for env in dict.fromkeys(g["env"] for g in result.groups):
+        table = Table(title=env, box=None, header_style="bold")
+        table.add_column("run", no_wrap=True)
+        for header, _ in shown:
+            table.add_column(header, justify="right", overflow="fold")
+        for g in (g for g in result.groups if g["env"] == env):
+            table.add_row(g["label"], *(cell(g, k) for _, k in shown))
+        console.print(table)
+    console.print(f"wrote {out / 'report.md'}, {out / 'report.json'}"
+                  + "".join(f", {p}" for p in result.pngs))
 
 
 def _cell(value: Any) -> str:

@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
-# The main job on the embedded defaults: set up, collect exploratory rollouts of RedBlueDoors-6x6,
-# label every distinct situation with the embedded LLM (score mode, 2 debate rounds), and look at
-# what was written with DuckDB. Rerunning it resumes (nothing is collected or asked twice).
+# The main job on the embedded defaults, the whole pipeline on RedBlueDoors-6x6 (about 15 minutes on
+# 2 cores): set up; collect exploratory rollouts; label every distinct situation with the embedded LLM
+# (score mode, 2 debate rounds) and look at it with DuckDB; train MAPPO distilled from those labels
+# beside plain MAPPO (lambda = 0), one core each; evaluate both; print the comparison table.
+# Rerunning it resumes (nothing is collected, asked or trained twice).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 source scripts/setup.sh
 DATA=${DATA:-data/rbd}
+RUNS=${RUNS:-runs/main}
+STEPS=${STEPS:-400000}
 llm4marl envs
 llm4marl collect --env RedBlueDoors-6x6 --episodes "${EPISODES:-200}" --policy skills --seed 0 --out "$DATA"
 python - "$DATA" <<'PY'
@@ -31,3 +35,21 @@ llm4marl sql "$DATA" "select l.round, round(avg((l.choice = o.oracle_option)::in
                       from labels l join observations o using (context_id, agent) group by l.round order by 1"
 echo "Where debate changed an agent's mind:"
 llm4marl sql "$DATA" "select text, choices from debate where changed order by text limit 10"
+
+echo
+echo "Training MAPPO+LLM and plain MAPPO side by side ($STEPS env steps each; logs in $RUNS/*.log):"
+mkdir -p "$RUNS"
+train() {  # name, extra flags...; resumes a run that was interrupted, skips one that is complete
+  local name=$1; shift
+  if [ -f "$RUNS/$name/checkpoint-latest.pt" ]; then set -- --resume "$RUNS/$name" --total-steps "$STEPS"
+  else set -- --env RedBlueDoors-6x6 --out "$RUNS/$name" --total-steps "$STEPS" --anneal-steps $((STEPS / 2)) "$@"; fi
+  OMP_NUM_THREADS=1 llm4marl train "$@" > "$RUNS/$name.log" 2>&1
+}
+train llm --labels "$DATA" --no-refresh &
+train mappo --teacher-coef 0 &
+wait
+tail -n 1 "$RUNS/llm.log" "$RUNS/mappo.log"
+llm4marl eval "$RUNS/llm" --episodes 100
+llm4marl eval "$RUNS/mappo" --episodes 100
+llm4marl report "$RUNS/llm" "$RUNS/mappo" --out "$RUNS/report" --title "main job: RedBlueDoors-6x6, one seed"
+echo "The full table is in $RUNS/report/report.md; the learning curves in $RUNS/report/*.png."

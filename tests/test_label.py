@@ -106,6 +106,16 @@ def test_sample_mode_is_seeded(tiny, tmp_path, llm):
     assert replies[0] >= 2 * 2 * 3  # at least samples x agents x contexts calls, more with retries
 
 
+def test_a_limited_run_labels_the_most_visited_contexts(small_dataset, tmp_path, llm):
+    data = _copy(small_dataset, tmp_path, "limited")
+    visits = dict(duckdb.sql(f"""select context_id, count(*) from '{data}/observations/*.parquet'
+                                 group by 1""").fetchall())
+    assert list(distinct_contexts(Dataset.open(data))) == sorted(visits, key=lambda c: (-visits[c], c))
+    label(LabelConfig(data=data, rounds=1, limit=3), backend=llm)
+    got = {row[0] for row in duckdb.sql(f"select distinct context_id from '{data}/labels/*.parquet'").fetchall()}
+    assert got == set(sorted(visits, key=lambda c: (-visits[c], c))[:3])
+
+
 def test_shards_are_disjoint_and_complete(tiny, tmp_path, llm):
     data = _copy(tiny, tmp_path)
     first = label(LabelConfig(data=data, rounds=1, shard=(0, 2)), backend=llm)

@@ -47,7 +47,7 @@ def _room(width=7, height=5):
 def test_go_to_walks_then_faces_then_stops():
     memory = _room()
     memory[5, 2] = (KEY, RED, 0)
-    free = np.zeros(memory.shape[:2], bool)
+    free = np.zeros((0, 2), np.int64)  # where the agents stand: none in the way
     option = parse("go to red key")
     # at (1, 2) facing right: walk forward
     assert skill_action(option, memory, (1, 2), 0, free) == FORWARD
@@ -61,7 +61,7 @@ def test_go_to_walks_then_faces_then_stops():
 def test_open_toggles_only_when_facing_the_door():
     memory = _room()
     memory[6, 2] = (DOOR, BLUE, CLOSED)
-    free = np.zeros(memory.shape[:2], bool)
+    free = np.zeros((0, 2), np.int64)  # where the agents stand: none in the way
     assert skill_action(parse("open blue door"), memory, (5, 2), 0, free) == TOGGLE
     assert skill_action(parse("open blue door"), memory, (5, 2), 1, free) == LEFT
 
@@ -71,7 +71,7 @@ def test_skills_never_walk_into_lava_nor_unseen_cells():
     memory[3, 1:4] = (LAVA, RED, 0)  # a lava wall with one gap at (3, 3)? no: full column
     memory[3, 3] = (EMPTY, 0, 0)
     memory[5, 1] = (KEY, RED, 0)
-    free = np.zeros(memory.shape[:2], bool)
+    free = np.zeros((0, 2), np.int64)  # where the agents stand: none in the way
     option = parse("go to red key")
     pos, d = (2, 1), 0  # facing the lava at (3, 1)
     for _ in range(20):
@@ -92,7 +92,7 @@ def test_unreachable_target_falls_back_to_exploring():
     memory[5, 2] = (KEY, RED, 0)
     memory[4, 1:4, 0] = WALL  # walled off
     memory[2, 3, 0] = 0  # an unseen cell to explore
-    free = np.zeros(memory.shape[:2], bool)
+    free = np.zeros((0, 2), np.int64)  # where the agents stand: none in the way
     explore = skill_action(parse("explore"), memory, (1, 1), 0, free)
     assert skill_action(parse("go to red key"), memory, (1, 1), 0, free) == explore
 
@@ -100,15 +100,14 @@ def test_unreachable_target_falls_back_to_exploring():
 def test_drop_avoids_the_cells_beside_doors():
     memory = _room()
     memory[6, 2] = (DOOR, BLUE, CLOSED)
-    free = np.zeros(memory.shape[:2], bool)
+    free = np.zeros((0, 2), np.int64)  # where the agents stand: none in the way
     drop = parse("drop red key")
     # facing (5, 2), beside the door: not there
     assert skill_action(drop, memory, (4, 2), 0, free) != 4
     # facing (3, 2), far from the door: drop
     assert skill_action(drop, memory, (2, 2), 0, free) == 4
     # but not onto another agent
-    occupied = free.copy()
-    occupied[3, 2] = True
+    occupied = np.array([[2, 2], [3, 2]])  # the agent itself, and another agent where it would drop
     assert skill_action(drop, memory, (2, 2), 0, occupied) != 4
 
 

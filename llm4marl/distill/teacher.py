@@ -18,7 +18,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from llm4marl.errors import UserError
+from llm4marl.pipeline.options import parse
 from llm4marl.pipeline.situation import SituationTracker
+from llm4marl.pipeline.skills import option_codes
 
 N_ACTIONS = 7
 CONTROLS = ("uniform", "oracle")
@@ -46,6 +48,7 @@ class TeacherPolicy:
         if self.source == "labels" and table is None:
             raise UserError("--teacher labels needs --labels DATA (a labelled dataset).")
         self.table = table or {}
+        self._coded: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
         if self.source == "labels":
@@ -60,13 +63,29 @@ class TeacherPolicy:
 
     def distribution(self, tracker: SituationTracker, a: int) -> np.ndarray | None:
         """pi_T(.|s) over the primitive actions for agent ``a``, or None without a teacher here."""
-        found = self.option_probs(tracker, a)
-        if found is None:
+        coded = self._coded_probs(tracker, a)
+        if coded is None:
             return None
-        options, probs = found
-        out = np.zeros(N_ACTIONS, dtype=np.float32)
-        live = [(o, p) for o, p in zip(options, probs, strict=True) if p > 0]
-        for action, (_, p) in zip(tracker.skill_actions(a, [o for o, _ in live]), live, strict=True):
-            out[action] += p
-        total = out.sum()
-        return out / total if total > 0 else None
+        return tracker.skill_mixture(a, *coded)
+
+    def _coded_probs(self, tracker: SituationTracker, a: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The options with p > 0 as skill codes, and their p: computed once per distinct entry."""
+        if self.source == "labels":
+            key: tuple = (tracker.context_id, a)
+        elif self.source == "uniform":
+            key = tracker.options[a]
+        else:
+            key = (tracker.options[a], tracker.oracle[a])
+        if key in self._coded:
+            return self._coded[key]
+        found = self.option_probs(tracker, a)
+        coded = None
+        if found is not None:
+            options, probs = found
+            live = [i for i, p in enumerate(probs) if p > 0]
+            if live:
+                coded = (option_codes([parse(options[i]) for i in live]),
+                         np.asarray([probs[i] for i in live], dtype=np.float64))
+        if coded is not None or self.source != "labels":  # a missing label may be refreshed later
+            self._coded[key] = coded
+        return coded

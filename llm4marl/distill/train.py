@@ -44,6 +44,7 @@ from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
 from llm4marl.pipeline.options import VOCABULARY
 from llm4marl.pipeline.situation import SituationTracker
+from llm4marl.pipeline.teacher import AGGREGATES
 
 CONFIG, METRICS, LATEST, BEST = "config.json", "metrics.parquet", "checkpoint-latest.pt", "checkpoint-best.pt"
 STATE = "envs-latest.json"
@@ -79,9 +80,21 @@ class TrainConfig:
     eval_every: int = 10              # iterations between greedy evaluations [O]
     eval_episodes: int = 20           # fixed seeds [O]
     teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
+    aggregate: str | None = None      # its debate rounds: last | mean | first (= no debate); None: the label run's
     refresh: bool = True              # label situations the store lacks, with the store's own teacher
     refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
+
+    @property
+    def group(self) -> str:
+        """``label`` or, by default, e.g. "MAPPO", "MAPPO+labels", "PPO+uniform" (PPO: one agent)."""
+        if self.label:
+            return self.label
+        agents = self.env_kwargs.get("agents", resolve(self.env).defaults.get("agents", 1))
+        algo = "PPO" if agents == 1 else "MAPPO"
+        kind = self.teacher_kind
+        return algo if kind is None or self.teacher_coef == 0 else f"{algo}+{kind}"
 
     @property
     def teacher_kind(self) -> str | None:
@@ -115,6 +128,8 @@ def _check(config: TrainConfig) -> None:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:
         parse_teacher(config.teacher)
+    if config.aggregate is not None and config.aggregate not in AGGREGATES:
+        raise UserError(f"unknown aggregate {config.aggregate!r}; choose {', '.join(AGGREGATES)}.")
 
 
 def _load_labels(config: TrainConfig, env_id: str) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
@@ -129,7 +144,7 @@ def _load_labels(config: TrainConfig, env_id: str) -> dict[tuple[str, int], tupl
                         f"{env_id} (`llm4marl collect --env {env_id}` then `llm4marl label`).")
     if dataset.manifest["option_vocabulary"] != list(VOCABULARY):
         raise UserError(f"the labels in {config.labels} use another option vocabulary than this llm4marl.")
-    table = teacher_distributions(dataset, config.teacher_id)
+    table = teacher_distributions(dataset, config.teacher_id, config.aggregate)
     if not table:
         raise UserError(f"{config.labels} has no labels yet: run `llm4marl label {config.labels}`.")
     return table
@@ -148,7 +163,8 @@ class Trainer:
         self.teacher = TeacherPolicy(kind, table) if kind is not None and config.teacher_coef > 0 else None
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
-            self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts)
+            self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts,
+                                         config.aggregate)
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
@@ -332,31 +348,11 @@ class Trainer:
     # -- evaluation ---------------------------------------------------------------------------------
     def evaluate(self, episodes: int, greedy: bool = True, seed_base: int = 10_000) -> dict[str, float]:
         """Fixed seeds, fresh envs; the training state is untouched."""
-        env = make(self.env_id, **self.config.env_kwargs)
-        generator = torch.Generator().manual_seed(seed_base)
-        results = []
-        for i in range(episodes):
-            obs, _ = env.reset(seed=seed_base + i)
-            total, steps, info = 0.0, 0, {}
-            while env.agents:
-                names = env.agents
-                agents = np.array([env.agent_index[n] for n in names])
-                x = self.encoder.actor(np.stack([obs[n]["image"] for n in names]),
-                                       np.array([obs[n]["direction"] for n in names]), agents)
-                with torch.no_grad():
-                    logits = self.actor(torch.from_numpy(x))
-                if greedy:
-                    acts = logits.argmax(-1)
-                else:
-                    acts = torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(1)
-                obs, rewards, _, _, infos = env.step(dict(zip(names, acts.tolist(), strict=True)))
-                total += float(np.mean(list(rewards.values())))
-                steps += 1
-                info = infos
-            results.append((total, steps, bool(next(iter(info.values()))["success"]) if info else False))
-        return {"eval_success_rate": float(np.mean([s for *_, s in results])),
-                "eval_mean_return": float(np.mean([r for r, *_ in results])),
-                "eval_episode_length": float(np.mean([n for _, n, _ in results]))}
+        from llm4marl.distill.evaluate import actor_policy, play
+
+        successes, ret, length = play(self.env_id, actor_policy(self.actor, self.encoder, greedy, seed_base),
+                                      episodes, seed_base, **self.config.env_kwargs)
+        return {"eval_success_rate": successes / episodes, "eval_mean_return": ret, "eval_episode_length": length}
 
     # -- checkpoints --------------------------------------------------------------------------------
     def save(self, path: Path) -> None:
@@ -404,13 +400,13 @@ class _Refresher:
     teacher the store was made with, appended to the store as new parts (the next run starts with
     them). Until then those steps have no KL term."""
 
-    def __init__(self, store: Dataset, teacher_id: str | None, per_iteration: int) -> None:
+    def __init__(self, store: Dataset, teacher_id: str | None, per_iteration: int, how: str | None = None) -> None:
         from llm4marl.pipeline.label import resolve_teacher_id
 
         self.store = store
         self.teacher_id = resolve_teacher_id(store, teacher_id)
         self.per_iteration = per_iteration
-        self.how = store.manifest["teachers"][self.teacher_id].get("aggregate", "last")
+        self.how = how or store.manifest["teachers"][self.teacher_id].get("aggregate", "last")
         self.pending: dict[str, tuple[int, list[str], list[tuple[str, ...]]]] = {}
         self._teacher = None  # the LLM, loaded at the first refresh
 

@@ -66,7 +66,7 @@ class LabelConfig:
     batch_contexts: int = 8          # contexts per written part (the most a kill can cost)
     n_ctx: int = DEFAULT_N_CTX
     threads: int | None = None       # llama.cpp threads (default: all cores)
-    limit: int | None = None         # label at most this many contexts (smoke runs)
+    limit: int | None = None         # label at most this many contexts, the most visited first
 
 
 @dataclass
@@ -90,7 +90,7 @@ def _check(config: LabelConfig) -> None:
     if config.backend == "openai" and not config.base_url:
         raise UserError("--backend openai needs --base-url (e.g. http://127.0.0.1:8000).")
     if config.aggregate not in AGGREGATES:
-        raise UserError(f"unknown --aggregate {config.aggregate!r}; choose last or mean.")
+        raise UserError(f"unknown --aggregate {config.aggregate!r}; choose last, mean or first.")
     if config.batch_contexts < 1:
         raise UserError("batch_contexts must be at least 1.")
 
@@ -104,22 +104,25 @@ def parse_shard(text: str) -> tuple[int, int]:
 
 
 def distinct_contexts(dataset: Dataset) -> dict[str, tuple[list[str], list[tuple[str, ...]]]]:
-    """context_id -> (texts, options) per agent, over all observation parts."""
+    """context_id -> (texts, options) per agent, over all observation parts, the most visited
+    contexts first (ties by id): a limited or interrupted label run has the labels that matter most."""
     if not dataset.part_paths("observations"):
         raise UserError(f"{dataset.root} has no observations yet: run `llm4marl collect --out {dataset.root}`.")
     try:
         rows = duckdb.sql(f"""
-            select context_id, agent, any_value(text), any_value(options)
+            select context_id, agent, any_value(text), any_value(options), count(*) as n
             from read_parquet('{dataset.glob("observations")}')
             group by context_id, agent order by context_id, agent""").fetchall()
     except duckdb.Error as e:
         raise UserError(f"cannot read the observation parts of {dataset.root}: {e}") from None
     out: dict[str, tuple[list[str], list[tuple[str, ...]]]] = {}
-    for cid, _agent, text, options in rows:
+    visits: dict[str, int] = {}
+    for cid, _agent, text, options, n in rows:
         texts, opts = out.setdefault(cid, ([], []))
         texts.append(text)
         opts.append(tuple(options))
-    return out
+        visits[cid] = visits.get(cid, 0) + n
+    return {cid: out[cid] for cid in sorted(out, key=lambda c: (-visits[c], c))}
 
 
 def in_shard(context_id: str, shard: tuple[int, int]) -> bool:
@@ -220,7 +223,7 @@ def label(
     contexts = {cid: v for cid, v in distinct_contexts(dataset).items() if in_shard(cid, config.shard)}
     _remove_orphan_transcripts(dataset, tid)
     done = labelled_contexts(dataset, tid) & set(contexts)
-    todo = [cid for cid in sorted(contexts) if cid not in done]
+    todo = [cid for cid in contexts if cid not in done]  # the most visited first
     if config.limit is not None:
         todo = todo[: max(0, config.limit - len(done))]
     with dataset.locked() as manifest:

@@ -79,3 +79,23 @@ def baselines(options: Mapping[Key, Sequence[str]], targets: Mapping[Key, Target
             "uniform": Agreement(uniform_top1, u.mean_p, u.n),
             "always the longest option": agreement(longest, targets, keys),
             "text-only ceiling": Agreement(ceiling, ceiling, len(keys))}
+
+
+def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]], dataset: Dataset) -> Agreement:
+    """Per agent-step top-1 agreement with the chooser over a dataset's observations (each row its
+    own ``oracle_option``), over the rows the teacher has a distribution for: how often the teacher's
+    favourite is what the chooser did in the situations the data holds."""
+    rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
+                          from read_parquet('{dataset.glob("observations")}') group by all""").fetchall()
+    top1 = p_sum = 0.0
+    n = 0
+    for cid, agent, target, count in rows:
+        found = teacher.get((cid, agent))
+        if found is None:
+            continue
+        options, probs = found
+        best = max(range(len(options)), key=lambda i: (probs[i], -i))
+        top1 += count * (options[best] == target)
+        p_sum += count * (probs[options.index(target)] if target in options else 0.0)
+        n += count
+    return Agreement(top1 / n, p_sum / n, n) if n else Agreement(float("nan"), float("nan"), 0)

@@ -17,7 +17,7 @@ from llm4marl.envs.registry import resolve
 from llm4marl.pipeline import text as textmod
 from llm4marl.pipeline.options import admissible, parse
 from llm4marl.pipeline.oracle import chooser_for
-from llm4marl.pipeline.skills import skill_actions
+from llm4marl.pipeline.skills import option_codes, skill_actions_kernel, skill_mixture
 
 _CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
 
@@ -55,16 +55,21 @@ class SituationTracker:
         self._oracle_key = None
         self._signature: tuple[bytes, bytes] | None = None
         self._read_images(observations)
-        world = self.env.world
-        self.memory.reset(self._images, np.asarray(world.agent_states.pos), np.asarray(world.agent_states.dir))
+        self._read_poses()
+        self.memory.reset(self._images, self.positions, self.directions)
         self._derive()
 
     def update(self, observations: dict[str, dict]) -> None:
         """Fold in one step's observations (agents already finished keep their last view)."""
         self._read_images(observations)
-        world = self.env.world
-        self.memory.update(self._images, np.asarray(world.agent_states.pos), np.asarray(world.agent_states.dir))
+        self._read_poses()
+        self.memory.update(self._images, self.positions, self.directions)
         self._derive()
+
+    def _read_poses(self) -> None:
+        states = self.env.world.agent_states
+        self.positions = np.array(states.pos, dtype=np.int64)   # [n, 2], as of the last reset/update
+        self.directions = np.array(states.dir, dtype=np.int64)  # [n]
 
     def _read_images(self, observations: dict[str, dict]) -> None:
         index = self.env.agent_index
@@ -123,14 +128,19 @@ class SituationTracker:
         return self.skill_actions(a, (option,))[0]
 
     def skill_actions(self, a: int, options: tuple[str, ...] | list[str]) -> list[int]:
-        """Agent ``a``'s primitive action under each of ``options``, right now."""
-        world = self.env.world
-        pos = np.asarray(world.agent_states.pos)
+        """Agent ``a``'s primitive action under each of ``options`` in the state of the last
+        :meth:`reset` / :meth:`update`."""
+        return self.skill_actions_coded(a, option_codes([parse(o) for o in options])).tolist()
 
-        def occupied() -> np.ndarray:
-            cells = np.zeros((world.width, world.height), dtype=np.bool_)
-            cells[pos[:, 0], pos[:, 1]] = True
-            return cells
+    def skill_actions_coded(self, a: int, codes: np.ndarray) -> np.ndarray:
+        """:meth:`skill_actions` of options given as :func:`~llm4marl.pipeline.skills.option_codes`
+        (the teacher caches them): one compiled call, no parsing."""
+        pos = self.positions
+        return skill_actions_kernel(codes, self.memory.maps[a], pos[a, 0], pos[a, 1], self.directions[a], pos,
+                                    self.memory.seen_at[a], True)
 
-        return skill_actions([parse(o) for o in options], self.memory.maps[a], pos[a],
-                             int(world.agent_states.dir[a]), occupied, self.memory.seen_at[a])
+    def skill_mixture(self, a: int, codes: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """sum_k weights[k] pi_k(.|s) over the 7 primitive actions, normalised (float32)."""
+        pos = self.positions
+        return skill_mixture(codes, weights, self.memory.maps[a], pos[a, 0], pos[a, 1], self.directions[a], pos,
+                             self.memory.seen_at[a], True)

@@ -17,8 +17,6 @@ deterministic: pi_k(a|s) is one-hot on :func:`skill_action`.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numba as nb
 import numpy as np
 from multigrid.core.actions import Action
@@ -160,68 +158,110 @@ def _explore_kernel(passable, memory, seen_at, use_seen, x, y, d):  # pragma: no
 _NO_SEEN = np.zeros((1, 1), dtype=np.int64)
 
 
-def _explore(passable: np.ndarray, memory: np.ndarray, seen_at: np.ndarray | None,
-             x: int, y: int, d: int) -> int:
-    if seen_at is None:
-        return int(_explore_kernel(passable, memory, _NO_SEEN, False, x, y, d))
-    return int(_explore_kernel(passable, memory, seen_at, True, x, y, d))
-
-
 def skill_action(
-    option: Option, memory: np.ndarray, pos: tuple[int, int], direction: int, occupied: np.ndarray,
+    option: Option, memory: np.ndarray, pos: tuple[int, int], direction: int, positions: np.ndarray,
     seen_at: np.ndarray | None = None,
 ) -> int:
     """The primitive action of ``option`` for an agent at ``pos`` facing ``direction`` whose
-    remembered map is ``memory`` (width x height x 3); ``occupied`` marks cells holding agents;
-    ``seen_at`` (width x height), when given, the step each cell was last in view."""
-    return skill_actions([option], memory, pos, direction, occupied, seen_at)[0]
+    remembered map is ``memory`` (width x height x 3); ``positions`` [n_agents, 2] are where the
+    agents stand; ``seen_at`` (width x height), when given, the step each cell was last in view."""
+    return skill_actions([option], memory, pos, direction, positions, seen_at)[0]
 
 
-_DONE = {GO_TO: NOOP, PICK_UP: PICKUP, OPEN_VERB: TOGGLE}
+_VERB_CODE = {EXPLORE: 0, GO_TO: 1, PICK_UP: 2, OPEN_VERB: 3, DROP: 4, WAIT: 5}
+_C_EXPLORE, _C_GO_TO, _C_PICK_UP, _C_OPEN, _C_DROP, _C_WAIT = range(6)
+
+
+def option_codes(options: list[Option] | tuple[Option, ...]) -> np.ndarray:
+    """[n, 3] int64 (verb code, target type, target colour) for :func:`skill_actions_kernel`."""
+    out = np.zeros((len(options), 3), dtype=np.int64)
+    for i, o in enumerate(options):
+        out[i, 0] = _VERB_CODE[o.verb]
+        if o.target is not None:
+            out[i, 1], out[i, 2] = o.target
+    return out
+
+
+@nb.njit(cache=True)
+def skill_actions_kernel(codes, memory, x, y, d, positions, seen_at, use_seen):  # pragma: no cover - compiled
+    """The action of every option in ``codes`` (see :func:`option_codes`) for the agent at (x, y)
+    facing ``d``; ``positions`` [n_agents, 2] mark the cells holding agents (drop avoids them).
+    Options on the same object share one search; the walkable map and explore are computed once."""
+    n = codes.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    searched = np.full(n, -3, dtype=np.int64)  # per option: its search's result, -3 = not searched
+    passable = np.zeros((1, 1), dtype=np.bool_)
+    have_passable = False
+    explore = -1
+    for i in range(n):
+        verb = codes[i, 0]
+        if verb == _C_WAIT:
+            out[i] = NOOP
+            continue
+        if not have_passable:
+            passable = walkable(memory)
+            passable[x, y] = True
+            have_passable = True
+        if verb != _C_EXPLORE:
+            action = -3
+            for j in range(i):  # go to / pick up / open X share X's search; drops share theirs
+                if searched[j] != -3 and ((verb == _C_DROP and codes[j, 0] == _C_DROP) or (
+                        verb != _C_DROP and codes[j, 0] != _C_DROP and codes[j, 1] == codes[i, 1]
+                        and codes[j, 2] == codes[i, 2])):
+                    action = searched[j]
+                    break
+            if action == -3:
+                if verb == _C_DROP:
+                    occupied = np.zeros((memory.shape[0], memory.shape[1]), dtype=np.bool_)
+                    for k in range(positions.shape[0]):
+                        occupied[positions[k, 0], positions[k, 1]] = True
+                    targets = drop_cells(memory, occupied)
+                    targets[x, y] = False
+                else:
+                    targets = object_cells(memory, codes[i, 1], codes[i, 2])
+                action = approach(passable, targets, x, y, d)
+            searched[i] = action
+            if action == ARRIVED:
+                if verb == _C_DROP:
+                    out[i] = DROP_ACTION
+                elif verb == _C_GO_TO:
+                    out[i] = NOOP
+                elif verb == _C_PICK_UP:
+                    out[i] = PICKUP
+                else:
+                    out[i] = TOGGLE
+                continue
+            if action != UNREACHABLE:
+                out[i] = action
+                continue
+        if explore < 0:
+            explore = _explore_kernel(passable, memory, seen_at, use_seen, x, y, d)
+        out[i] = explore
+    return out
+
+
+@nb.njit(cache=True)
+def skill_mixture(codes, weights, memory, x, y, d, positions, seen_at, use_seen):  # pragma: no cover - compiled
+    """sum_k weights[k] * onehot(action of option k), normalised: the teacher's pi_T in one call."""
+    actions = skill_actions_kernel(codes, memory, x, y, d, positions, seen_at, use_seen)
+    out = np.zeros(7, dtype=np.float64)
+    for k in range(actions.shape[0]):
+        out[actions[k]] += weights[k]
+    return (out / out.sum()).astype(np.float32)
 
 
 def skill_actions(
     options: list[Option], memory: np.ndarray, pos: tuple[int, int], direction: int,
-    occupied: np.ndarray | Callable[[], np.ndarray], seen_at: np.ndarray | None = None,
+    positions: np.ndarray, seen_at: np.ndarray | None = None, codes: np.ndarray | None = None,
 ) -> list[int]:
-    """:func:`skill_action` of several options at once (the teacher needs every admissible one):
-    the walkable map is built once, and options on the same object (go to / pick up / open X) share
-    one search. ``occupied`` may be a function, called only if an option needs it (drop)."""
-    x, y = int(pos[0]), int(pos[1])
-    d = int(direction)
-    passable = None
-    approached: dict[object, int] = {}
-    explore: int | None = None
-    out = []
-    for option in options:
-        verb = option.verb
-        if verb == WAIT:
-            out.append(NOOP)
-            continue
-        if passable is None:
-            passable = walkable(memory)
-            passable[x, y] = True
-        if verb != EXPLORE:
-            key = DROP if verb == DROP else option.target
-            action = approached.get(key)
-            if action is None:
-                if verb == DROP:
-                    targets = drop_cells(memory, occupied() if callable(occupied) else occupied)
-                    targets[x, y] = False
-                else:
-                    t, c = option.target  # type: ignore[misc]
-                    targets = object_cells(memory, t, c)
-                action = approached[key] = int(approach(passable, targets, x, y, d))
-            if action == ARRIVED:
-                out.append(DROP_ACTION if verb == DROP else _DONE[verb])
-                continue
-            if action != UNREACHABLE:
-                out.append(action)
-                continue
-        if explore is None:
-            explore = _explore(passable, memory, seen_at, x, y, d)
-        out.append(explore)
-    return out
+    """:func:`skill_action` of several options at once (the teacher needs every admissible one),
+    in one compiled call. ``positions`` [n_agents, 2]: where the agents stand; ``codes``: the
+    options' :func:`option_codes`, when the caller has them cached."""
+    codes = option_codes(options) if codes is None else codes
+    seen = _NO_SEEN if seen_at is None else seen_at
+    return skill_actions_kernel(codes, memory, int(pos[0]), int(pos[1]), int(direction),
+                                np.asarray(positions, dtype=np.int64).reshape(-1, 2), seen,
+                                seen_at is not None).tolist()
 
 
 def skill_done(option: Option, before: tuple | None, after: tuple | None, action: int) -> bool:

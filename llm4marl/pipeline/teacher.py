@@ -32,7 +32,7 @@ from llm4marl.pipeline.backends import Backend
 from llm4marl.pipeline.prompt import CLOSE, Template, debate_lines, parse_reply
 
 MODES = ("score", "sample")
-AGGREGATES = ("last", "mean")
+AGGREGATES = ("last", "mean", "first")  # first: round 1 alone, i.e. the same teacher without debate
 
 
 @dataclass(frozen=True)
@@ -121,12 +121,15 @@ def call_seed(seed: int, context_id: str, agent: int, round_: int, k: int) -> in
 
 
 def aggregate(rounds: list[list[float]], how: str) -> list[float]:
-    """The teacher's distribution from the per-round ones: the last round, or their mean."""
+    """The teacher's distribution from the per-round ones: the last round, their mean, or the first
+    (round 1 never sees the other agents' choices, so it is exactly the teacher without debate)."""
     if how == "last":
         return list(rounds[-1])
+    if how == "first":
+        return list(rounds[0])
     if how == "mean":
         return list(np.mean(np.asarray(rounds, dtype=np.float64), axis=0))
-    raise UserError(f"unknown --aggregate {how!r}; choose last or mean.")
+    raise UserError(f"unknown --aggregate {how!r}; choose last, mean or first.")
 
 
 class Teacher:

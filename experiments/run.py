@@ -1,0 +1,257 @@
+"""Run one experiment table end to end: collect -> label -> train every method x seed -> eval -> report.
+
+    python experiments/run.py experiments/table1.toml               # the paper's Table 1
+    python experiments/run.py experiments/marl.toml --jobs 2        # the multi-agent table
+    python experiments/run.py experiments/quality.toml              # teacher quality vs sample efficiency
+
+An experiment file (TOML) names the envs, the seeds, the settings of each stage and the methods; see
+the files beside this one. Everything is resumable: a rerun skips the stages and runs that are
+complete and resumes the ones that are not, so an interrupted table costs only the iteration it
+was in. Runs go to ``runs/<name>/``, the report (markdown, JSON, PNGs) to ``docs/results/<name>/``.
+
+Teachers in the tables:
+- ``labels``: the embedded LLM's labels of the env's dataset (``aggregate = "first"`` reads round 1
+  alone, which is exactly the teacher without debate; ``"last"`` the debate's last round);
+- ``uniform``, ``oracle``, ``oracle:P``: the controls of ``llm4marl train --teacher``;
+- ``[[alone]]`` entries evaluate a teacher acting alone (``teacher = ...``) or the scripted chooser
+  (``oracle = true``), with no training.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import replace
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def slug(label: str) -> str:
+    return re.sub(r"[^A-Za-z0-9]+", "-", label).strip("-").lower()
+
+
+# -- stage one and two, per env ------------------------------------------------------------------------
+def make_data(exp: dict[str, Any], env: str, runs: Path) -> tuple[Path, str | None]:
+    from llm4marl.pipeline.collect import CollectConfig, collect
+    from llm4marl.pipeline.label import LabelConfig, label
+
+    data = runs / "data" / env
+    t = time.perf_counter()
+    result = collect(CollectConfig(env=env, out=data, **exp.get("collect", {})))
+    print(f"[{env}] collect: {result.episodes_written} new episodes ({result.episodes_skipped} stored) "
+          f"in {time.perf_counter() - t:.0f}s", flush=True)
+    if not exp.get("label", {}).get("enabled", True):
+        return data, None
+    t = time.perf_counter()
+    settings = {k: v for k, v in exp.get("label", {}).items() if k != "enabled"}
+    lab = label(LabelConfig(data=data, **settings))
+    print(f"[{env}] label: {lab.contexts_labelled} new contexts ({lab.contexts_done_before} labelled before), "
+          f"{lab.llm_calls} LLM calls in {time.perf_counter() - t:.0f}s", flush=True)
+    return data, lab.teacher_id
+
+
+# -- stage three, one job per (env, method, seed) ---------------------------------------------------------
+def train_and_eval(cfg_json: dict[str, Any], episodes: int) -> tuple[str, float, float]:
+    """Train (or resume, or skip when complete) one run, then evaluate it. Runs in a worker process."""
+    import torch
+
+    from llm4marl.distill.evaluate import EVAL_FILE, evaluate_run
+    from llm4marl.distill.train import CONFIG, LATEST, METRICS, TrainConfig, train
+
+    torch.set_num_threads(1)  # one core per run: the pool runs as many as there are cores
+    cfg = TrainConfig.from_json(cfg_json)
+    out = cfg.out
+    per = cfg.num_envs * cfg.rollout_steps
+    total = math.ceil(cfg.total_steps / per)
+    t = time.perf_counter()
+    done = 0
+    if (out / METRICS).is_file():
+        import pyarrow.parquet as pq
+
+        done = pq.read_metadata(out / METRICS).num_rows
+    if done < total:
+        train(cfg, resume=(out / LATEST).is_file() and (out / CONFIG).is_file())
+    trained = time.perf_counter() - t
+    t = time.perf_counter()
+    if not (out / EVAL_FILE).is_file() or (out / EVAL_FILE).stat().st_mtime < (out / LATEST).stat().st_mtime:
+        evaluate_run(out, episodes)
+    return str(out), trained, time.perf_counter() - t
+
+
+def alone_eval(env: str, entry: dict[str, Any], data: str | None, teacher_id: str | None, out: str,
+               episodes: int) -> tuple[str, float, float]:
+    from llm4marl.distill.evaluate import EVAL_FILE, evaluate_oracle, evaluate_teacher, save_results
+
+    t = time.perf_counter()
+    path = Path(out)
+    if not (path / EVAL_FILE).is_file():
+        if entry.get("oracle"):
+            results = evaluate_oracle(env, episodes)
+        else:
+            kind = entry["teacher"]
+            results = evaluate_teacher(env, Path(data) if kind == "labels" else None, kind, episodes,
+                                       teacher_id=teacher_id)
+        results = [replace(r, label=entry["label"]) for r in results]
+        save_results(path / EVAL_FILE, results, {"entry": entry})
+    return out, 0.0, time.perf_counter() - t
+
+
+# -- the teacher's agreement with the chooser, for the table --------------------------------------------
+def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None) -> dict[str, dict[str, float]]:
+    """Per method label: the teacher's top-1 agreement with the scripted chooser and the mean
+    probability it gives the chooser's option, per agent-step of the env's dataset."""
+    import duckdb
+
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.distill.teacher import parse_teacher
+    from llm4marl.pipeline.label import teacher_distributions
+    from llm4marl.pipeline.quality import step_agreement
+
+    ds = Dataset.open(data)
+    rows = f"read_parquet('{ds.glob('observations')}')"
+    inv_k = duckdb.sql(f"select avg(1.0 / len(options)) from {rows}").fetchall()[0][0]  # uniform's expected top-1
+    out = {}
+    for m in [*exp.get("method", []), *exp.get("alone", [])]:
+        kind = m.get("teacher")
+        if kind is None or m.get("teacher_coef", 1.0) == 0:
+            continue
+        if kind == "labels":
+            if teacher_id is None:
+                continue
+            a = step_agreement(teacher_distributions(ds, teacher_id, m.get("aggregate")), ds)
+            out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p}
+        else:
+            _, p = parse_teacher(kind)
+            p = 0.0 if kind == "uniform" else p
+            out[m["label"]] = {"teacher": kind, "teacher_top1": 1.0 if p > 0 else inv_k,
+                               "teacher_p_chooser": p + (1 - p) * inv_k}
+    return out
+
+
+def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
+    """Steps to 90 % and normalised AULC against the teacher's probability on the chooser's option."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from llm4marl.datasets.store import atomic_write
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    trained = [g for g in groups if "normalised_aulc" in g]  # not the teachers evaluated alone
+    controls = sorted((g for g in trained if g.get("teacher") not in (None, "labels")),
+                      key=lambda g: g["teacher_p_chooser"])
+    llm = [g for g in trained if g.get("teacher") == "labels"]
+    base = next((g for g in trained if g.get("teacher") is None), None)
+    for ax, key, title in ((axes[0], "steps_to_90", "env steps to 90 % training success (median)"),
+                           (axes[1], "normalised_aulc", "normalised AULC (mean)")):
+        xs = [g["teacher_p_chooser"] for g in controls]
+        ys = [g.get(key, math.nan) for g in controls]
+        ax.plot(xs, ys, "o-", color="tab:blue", label="oracle:P teachers (P = 0 is uniform)")
+        for g, x, y in zip(controls, xs, ys, strict=True):
+            seeds = g.get(key + "_per_seed", [])
+            ax.scatter([x] * len(seeds), seeds, s=10, color="tab:blue", alpha=0.35)
+            if not math.isnan(y):
+                ax.annotate(g["label"].replace("MAPPO+", ""), (x, y), textcoords="offset points", xytext=(4, 4),
+                            fontsize=7)
+        for g in llm:
+            y = g.get(key, math.nan)
+            ax.scatter([g["teacher_p_chooser"]], [y], marker="*", s=180, color="tab:red", zorder=5,
+                       label=f"{g['label']} (top-1 agreement {g['teacher_top1']:.2f})")
+            ax.scatter([g["teacher_p_chooser"]] * len(g.get(key + "_per_seed", [])), g.get(key + "_per_seed", []),
+                       marker="*", s=30, color="tab:red", alpha=0.4)
+        if base is not None and not math.isnan(base.get(key, math.nan)):
+            ax.axhline(base[key], color="grey", ls="--", lw=1, label=f"{base['label']} (no teacher)")
+        ax.set_xlabel("teacher's mean probability on the scripted chooser's option")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, loc="best")
+    fig.text(0.5, -0.02, "small dots: single seeds (a seed that never reached 90 % is not drawn)", ha="center",
+             fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png"))
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("experiment", type=Path)
+    parser.add_argument("--jobs", type=int, default=2, help="runs trained at once (one core each)")
+    parser.add_argument("--runs", type=Path, default=None, help="default: runs/<name>")
+    parser.add_argument("--results", type=Path, default=None, help="default: docs/results/<name>")
+    args = parser.parse_args()
+    exp = tomllib.loads(args.experiment.read_text())
+    name = exp["name"]
+    runs = args.runs or ROOT / "runs" / exp.get("runs", name)  # experiments may share runs (quality, marl)
+    results = args.results or ROOT / "docs" / "results" / name
+    started = time.perf_counter()
+    timing: dict[str, float] = {}
+
+    t = time.perf_counter()
+    data = {env: make_data(exp, env, runs) for env in exp["envs"]}
+    timing["collect_and_label_s"] = time.perf_counter() - t
+
+    jobs = []
+    for env in exp["envs"]:
+        path, teacher_id = data[env]
+        for m in exp.get("method", []):
+            settings = {**exp.get("train", {}), **{k: v for k, v in m.items() if k != "label"}}
+            uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
+                                                                   settings.get("teacher_coef", 1.0) > 0)
+            for seed in exp["seeds"]:
+                cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed,
+                       "label": m["label"], "labels": str(path) if uses_labels else None,
+                       "teacher_id": teacher_id if uses_labels else None, **settings}
+                if not uses_labels:
+                    cfg.pop("teacher_id")
+                jobs.append(("train", cfg))
+        for entry in exp.get("alone", []):
+            jobs.append(("alone", (env, entry, str(path), teacher_id, str(runs / env / slug(entry["label"])))))
+
+    t = time.perf_counter()
+    episodes = exp.get("eval_episodes", 100)
+    train_seconds = 0.0
+    with ProcessPoolExecutor(args.jobs, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(train_and_eval, job, episodes) if kind == "train" else
+                   pool.submit(alone_eval, *job, episodes) for kind, job in jobs]
+        for i, future in enumerate(as_completed(futures), 1):
+            out, trained, evaluated = future.result()
+            train_seconds += trained
+            print(f"[{i}/{len(futures)}] {Path(out).relative_to(runs)}: trained {trained:.0f}s, "
+                  f"evaluated {evaluated:.0f}s", flush=True)
+    timing["train_and_eval_wall_s"] = time.perf_counter() - t
+    timing["train_cpu_s"] = train_seconds
+
+    from llm4marl.distill.report import report
+
+    extra: dict[tuple[str, str], dict[str, Any]] = {}
+    for env in exp["envs"]:
+        path, teacher_id = data[env]
+        for label, figures in agreements(exp, env, path, teacher_id).items():
+            from llm4marl.envs import resolve
+
+            extra[(resolve(env).id, label)] = figures
+    paths = [Path(cfg["out"]) if kind == "train" else Path(job[4]) for kind, job in jobs for cfg in [job]]
+    columns = [("teacher top-1 agreement", "teacher_top1"), ("teacher P(chooser's option)", "teacher_p_chooser")]
+    rep = report(paths, results, exp.get("title", name), extra, columns)
+    if "quality" in exp:
+        for env in dict.fromkeys(g["env"] for g in rep.groups):
+            quality_plot([g for g in rep.groups if g["env"] == env], results / f"quality-{env}.png")
+    timing["total_s"] = time.perf_counter() - started
+    command = f"python experiments/run.py {args.experiment} --jobs {args.jobs}"
+    (results / "timing.json").write_text(json.dumps({"command": command, **timing}, indent=2) + "\n")
+    print(rep.markdown)
+    print(f"timing: {json.dumps(timing)}\nwrote {results}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

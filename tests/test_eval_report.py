@@ -1,0 +1,115 @@
+"""`eval` on tiny trained runs, the teacher alone and the chooser; `report` from two tiny runs."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from llm4marl.cli import app
+from llm4marl.distill.evaluate import EVAL_FILE, evaluate_oracle, evaluate_run, evaluate_teacher
+from llm4marl.distill.report import load_run, max_return, report
+from llm4marl.distill.train import TrainConfig, train
+from llm4marl.errors import UserError
+
+TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 1, "eval_every": 1, "eval_episodes": 2}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Two seeds of plain MAPPO and one of the oracle teacher, 3 iterations each."""
+    root = tmp_path_factory.mktemp("runs")
+    out = []
+    for name, kw in (("mappo-s0", {"seed": 0}), ("mappo-s1", {"seed": 1}),
+                     ("oracle-s0", {"seed": 0, "teacher": "oracle", "label": "MAPPO+oracle"})):
+        train(TrainConfig(env="RedBlueDoors-6x6", out=root / name, total_steps=3 * 64, **TINY, **kw))
+        out.append(root / name)
+    return out
+
+
+def test_eval_a_trained_run(runs):
+    results = evaluate_run(runs[0], episodes=4, seed=5)
+    assert [r.mode for r in results] == ["greedy", "sampled"]
+    for r in results:
+        assert r.episodes == 4 and 0 <= r.successes <= 4 and r.success_rate == r.successes / 4
+        lo, hi = r.success_ci95
+        assert 0 <= lo <= r.success_rate <= hi <= 1
+        assert 0 < r.episode_length <= 720
+    saved = json.loads((runs[0] / EVAL_FILE).read_text())
+    assert [r["mode"] for r in saved["results"]] == ["greedy", "sampled"]
+    # the same seeds give the same numbers
+    assert evaluate_run(runs[0], episodes=4, seed=5, save=False) == results
+
+
+def test_the_scripted_chooser_alone_always_succeeds():
+    (r,) = evaluate_oracle("RedBlueDoors-6x6", episodes=5)
+    assert r.success_rate == 1.0 and r.mean_return > 0.9 and r.label == "scripted oracle"
+
+
+def test_teacher_alone_with_real_labels_and_the_controls(labelled):
+    greedy, sampled = evaluate_teacher("RedBlueDoors-6x6", labelled, "labels", episodes=2)
+    assert greedy.label == "teacher alone" and 0 <= greedy.extra["unlabelled_steps"] <= 1
+    assert sampled.mode == "sampled" and sampled.episodes == 2
+    (oracle,) = evaluate_teacher("RedBlueDoors-6x6", None, "oracle", episodes=3, modes=("greedy",))
+    assert oracle.success_rate == 1.0  # the chooser's option with P = 1, run greedily, is the chooser
+    with pytest.raises(UserError, match="needs the labelled dataset"):
+        evaluate_teacher("RedBlueDoors-6x6", None, "labels", episodes=1)
+
+
+def test_report_renders_a_table_and_a_png(runs, tmp_path: Path):
+    evaluate_run(runs[2], episodes=2)
+    rep = report(runs, tmp_path / "rep", "tiny")
+    labels = {g["label"]: g for g in rep.groups}
+    assert set(labels) == {"MAPPO", "MAPPO+oracle"}
+    assert labels["MAPPO"]["seeds"] == 2 and labels["MAPPO+oracle"]["seeds"] == 1
+    g = labels["MAPPO"]
+    assert 0 <= g["normalised_aulc"] <= 1 and math.isfinite(g["aulc"])
+    assert g["env_steps"] == 3 * 64
+    assert "eval_success_greedy" in labels["MAPPO+oracle"]
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| MAPPO |" in md and "| MAPPO+oracle |" in md and "normalised AULC" in md
+    assert json.loads((tmp_path / "rep" / "report.json").read_text())[0]["env"] == "RedBlueDoors-6x6-v1"
+    (png,) = rep.pngs
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_report_reads_eval_only_directories(tmp_path: Path):
+    from llm4marl.distill.evaluate import save_results
+
+    save_results(tmp_path / "oracle" / EVAL_FILE, evaluate_oracle("RedBlueDoors-6x6", episodes=2), {})
+    run = load_run(tmp_path / "oracle")
+    assert run.label == "scripted oracle" and run.metrics == []
+    rep = report([tmp_path / "oracle"], tmp_path / "rep")
+    assert rep.groups[0]["eval_success_greedy"] == 1.0 and rep.pngs == []
+    with pytest.raises(UserError, match="neither a training run"):
+        report([tmp_path], tmp_path / "rep2")
+
+
+def test_max_return():
+    assert max_return("RedBlueDoors-6x6") == 1.0
+    assert max_return("LockedHallway-4Rooms") == 4.0
+    assert max_return("SimpleDoorKey") == 1.0
+
+
+def test_cli_eval_and_report(runs, tmp_path: Path):
+    cli = CliRunner()
+    r = cli.invoke(app, ["eval", str(runs[1]), "--episodes", "2"])
+    assert r.exit_code == 0, r.output
+    assert "greedy" in r.output and "95 % interval" in r.output
+    r = cli.invoke(app, ["eval", "--env", "RedBlueDoors-6x6", "--oracle", "--episodes", "2", "--out",
+                         str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "o" / EVAL_FILE).is_file()
+    r = cli.invoke(app, ["report", *map(str, runs[:2]), str(tmp_path / "o"), "--out", str(tmp_path / "rep")])
+    assert r.exit_code == 0, r.output
+    assert "scripted oracle" in r.output and (tmp_path / "rep" / "report.md").is_file()
+    # bad input: a clear one-line error, exit 2
+    r = cli.invoke(app, ["eval", str(tmp_path / "nope")])
+    assert r.exit_code == 2 and "not a training run" in r.output
+    r = cli.invoke(app, ["eval", "--oracle", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "--oracle needs --env" in r.output
+    r = cli.invoke(app, ["eval", str(runs[0]), "--episodes", "0"])
+    assert r.exit_code == 2 and "at least 1" in r.output
