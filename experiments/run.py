@@ -4,7 +4,8 @@
     python experiments/run.py experiments/marl.toml --jobs 2        # the multi-agent table
     python experiments/run.py experiments/quality.toml              # teacher quality vs sample efficiency
 
-An experiment file (TOML) names the envs, the seeds, the settings of each stage and the methods; see
+An experiment file (TOML) names the envs, the seeds, the settings of each stage (``[collect]``,
+``[label]``, ``[train]``, overridden per env by ``[env."<id>".collect]`` etc.) and the methods; see
 the files beside this one. Everything is resumable: a rerun skips the stages and runs that are
 complete and resumes the ones that are not, so an interrupted table costs only the iteration it
 was in. Runs go to ``runs/<name>/``, the report (markdown, JSON, PNGs) to ``docs/results/<name>/``.
@@ -40,19 +41,24 @@ def slug(label: str) -> str:
 
 
 # -- stage one and two, per env ------------------------------------------------------------------------
+def stage(exp: dict[str, Any], env: str, name: str) -> dict[str, Any]:
+    """A stage's settings for one env: the experiment's ``[name]``, then ``[env."<env>".name]``."""
+    return {**exp.get(name, {}), **exp.get("env", {}).get(env, {}).get(name, {})}
+
+
 def make_data(exp: dict[str, Any], env: str, runs: Path) -> tuple[Path, str | None]:
     from llm4marl.pipeline.collect import CollectConfig, collect
     from llm4marl.pipeline.label import LabelConfig, label
 
     data = runs / "data" / env
     t = time.perf_counter()
-    result = collect(CollectConfig(env=env, out=data, **exp.get("collect", {})))
+    result = collect(CollectConfig(env=env, out=data, **stage(exp, env, "collect")))
     print(f"[{env}] collect: {result.episodes_written} new episodes ({result.episodes_skipped} stored) "
           f"in {time.perf_counter() - t:.0f}s", flush=True)
-    if not exp.get("label", {}).get("enabled", True):
+    if not stage(exp, env, "label").get("enabled", True):
         return data, None
     t = time.perf_counter()
-    settings = {k: v for k, v in exp.get("label", {}).items() if k != "enabled"}
+    settings = {k: v for k, v in stage(exp, env, "label").items() if k != "enabled"}
     lab = label(LabelConfig(data=data, **settings))
     print(f"[{env}] label: {lab.contexts_labelled} new contexts ({lab.contexts_done_before} labelled before), "
           f"{lab.llm_calls} LLM calls in {time.perf_counter() - t:.0f}s", flush=True)
@@ -204,7 +210,7 @@ def main() -> None:
     for env in exp["envs"]:
         path, teacher_id = data[env]
         for m in exp.get("method", []):
-            settings = {**exp.get("train", {}), **{k: v for k, v in m.items() if k != "label"}}
+            settings = {**stage(exp, env, "train"), **{k: v for k, v in m.items() if k != "label"}}
             uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
                                                                    settings.get("teacher_coef", 1.0) > 0)
             for seed in exp["seeds"]:

@@ -9,7 +9,8 @@ level: the median, a seed that never got there counting as never).
 Columns (per group): seeds; AULC of the training return curve and its normalised value (the
 paper's metric, :mod:`llm4marl.distill.metrics`); cumulative training reward; env steps to 50/80/90 %
 training success (smoothed over 5 iterations); final training success (last 10 iterations); eval
-success rate (greedy, with the seeds' spread) and eval mean return.
+success rate (greedy, with the seeds' spread) and eval mean return; the share of teacher-taught
+agent-steps whose situation had a label (while lambda > 0).
 """
 
 from __future__ import annotations
@@ -85,6 +86,10 @@ def run_figures(run: Run) -> dict[str, float]:
         tail = [s for s in success[-FINAL_ITERATIONS:] if not math.isnan(s)]
         out["final_success"] = float(np.mean(tail)) if tail else math.nan
         out["env_steps"] = float(x[-1])
+        taught = [r["label_hit_rate"] for r in run.metrics if r["teacher_coef"] > 0 and not math.isnan(
+            r["label_hit_rate"])]
+        if taught:
+            out["label_hit_rate"] = float(np.mean(taught))
     for mode in ("greedy", "sampled"):
         e = run.eval_of(mode)
         if e is not None:
@@ -130,7 +135,7 @@ COLUMNS = (  # (header, key)
     ("cumulative training reward", "cumulative_reward"), ("steps to 50 %", "steps_to_50"),
     ("steps to 80 %", "steps_to_80"), ("steps to 90 %", "steps_to_90"), ("final training success", "final_success"),
     ("eval success (greedy)", "eval_success_greedy"), ("eval return (greedy)", "eval_return_greedy"),
-    ("eval success (sampled)", "eval_success_sampled"),
+    ("eval success (sampled)", "eval_success_sampled"), ("label hit rate", "label_hit_rate"),
 )
 
 

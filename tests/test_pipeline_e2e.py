@@ -1,0 +1,86 @@
+"""The whole pipeline at tiny sizes: collect -> label (the real embedded model) -> train -> eval ->
+report through the CLI, and the experiments driver."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from llm4marl.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_collect_label_train_eval_report(tmp_path: Path):
+    cli = CliRunner()
+    data, runs = tmp_path / "data", tmp_path / "runs"
+
+    def ok(*args: str) -> str:
+        r = cli.invoke(app, list(args))
+        assert r.exit_code == 0, r.output
+        return r.output
+
+    ok("collect", "--env", "RedBlueDoors-6x6", "--episodes", "2", "--policy", "oracle", "--seed", "3",
+       "--out", str(data))
+    ok("label", str(data), "--rounds", "2")
+    for name, extra in (("llm", ["--labels", str(data), "--no-refresh"]), ("mappo", ["--teacher-coef", "0"])):
+        ok("train", "--env", "RedBlueDoors-6x6", "--out", str(runs / name), "--total-steps", "4096", *extra)
+        ok("eval", str(runs / name), "--episodes", "3")
+    ok("eval", "--teacher", str(data), "--out", str(runs / "teacher"), "--episodes", "2")
+    out = ok("report", str(runs / "llm"), str(runs / "mappo"), str(runs / "teacher"), "--out", str(tmp_path / "rep"))
+    assert "MAPPO+labels" in out and "MAPPO" in out and "teacher alone" in out
+    groups = json.loads((tmp_path / "rep" / "report.json").read_text())
+    llm = next(g for g in groups if g["label"] == "MAPPO+labels")
+    assert llm["env_steps"] == 4096 and 0 < llm["label_hit_rate"] <= 1
+    assert (tmp_path / "rep" / "curves-RedBlueDoors-6x6-v1.png").stat().st_size > 10_000
+
+
+def test_experiments_driver_runs_a_table_and_resumes(tmp_path: Path):
+    exp = tmp_path / "tiny.toml"
+    exp.write_text("""
+name = "tiny"
+title = "tiny table"
+envs = ["RedBlueDoors-6x6"]
+seeds = [0, 1]
+eval_episodes = 2
+[quality]
+plot = true
+[collect]
+episodes = 2
+policy = "oracle"
+[label]
+enabled = false
+[train]
+total_steps = 256
+num_envs = 2
+rollout_steps = 64
+epochs = 1
+[[method]]
+label = "MAPPO"
+teacher_coef = 0.0
+[[method]]
+label = "MAPPO+oracle:0.5"
+teacher = "oracle:0.5"
+[[alone]]
+label = "scripted oracle alone"
+oracle = true
+""")
+    cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), str(exp), "--jobs", "2",
+           "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "| MAPPO+oracle:0.5 | 2 |" in first.stdout and "| scripted oracle alone | 1 |" in first.stdout
+    results = tmp_path / "results"
+    assert {p.name for p in results.iterdir()} >= {"report.md", "report.json", "timing.json",
+                                                   "curves-RedBlueDoors-6x6-v1.png", "quality-RedBlueDoors-6x6-v1.png"}
+    groups = {g["label"]: g for g in json.loads((results / "report.json").read_text())}
+    assert groups["MAPPO+oracle:0.5"]["teacher_top1"] == 1.0
+    assert 0 < groups["MAPPO+oracle:0.5"]["teacher_p_chooser"] < 1
+    # a rerun trains nothing again
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "trained 0s" in second.stdout and "trained 1s" not in second.stdout
