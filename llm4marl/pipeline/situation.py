@@ -20,6 +20,7 @@ from llm4marl.pipeline.oracle import chooser_for
 from llm4marl.pipeline.skills import option_codes, skill_actions_kernel, skill_mixture
 
 _CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
+_POS, _DIR = AgentState.POS, AgentState.DIR
 
 
 class SituationTracker:
@@ -67,9 +68,10 @@ class SituationTracker:
         self._derive()
 
     def _read_poses(self) -> None:
-        states = self.env.world.agent_states
-        self.positions = np.array(states.pos, dtype=np.int64)   # [n, 2], as of the last reset/update
-        self.directions = np.array(states.dir, dtype=np.int64)  # [n]
+        states = np.asarray(self.env.world.agent_states).view(np.ndarray)
+        self.positions = states[:, _POS].astype(np.int64)   # [n, 2], as of the last reset/update
+        self.directions = states[:, _DIR].astype(np.int64)  # [n]
+        self._carry = states[:, _CARRY]
 
     def _read_images(self, observations: dict[str, dict]) -> None:
         index = self.env.agent_index
@@ -77,7 +79,7 @@ class SituationTracker:
             self._images[index[name]] = ob["image"]
 
     def _derive(self) -> None:
-        carry = np.asarray(self.env.world.agent_states)[:, _CARRY]
+        carry = self._carry
         changed = self.memory.objects_changed
         # Texts, options and choices depend only on remembered objects, what agents hold and who
         # sees whom: most steps change none of them.
@@ -141,6 +143,4 @@ class SituationTracker:
 
     def skill_mixture(self, a: int, codes: np.ndarray, weights: np.ndarray) -> np.ndarray:
         """sum_k weights[k] pi_k(.|s) over the 7 primitive actions, normalised (float32)."""
-        pos = self.positions
-        return skill_mixture(codes, weights, self.memory.maps[a], pos[a, 0], pos[a, 1], self.directions[a], pos,
-                             self.memory.seen_at[a], True)
+        return skill_mixture(codes, weights, self.memory.maps, self.memory.seen_at, self.positions, self.directions, a)

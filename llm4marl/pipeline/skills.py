@@ -241,9 +241,11 @@ def skill_actions_kernel(codes, memory, x, y, d, positions, seen_at, use_seen): 
 
 
 @nb.njit(cache=True)
-def skill_mixture(codes, weights, memory, x, y, d, positions, seen_at, use_seen):  # pragma: no cover - compiled
-    """sum_k weights[k] * onehot(action of option k), normalised: the teacher's pi_T in one call."""
-    actions = skill_actions_kernel(codes, memory, x, y, d, positions, seen_at, use_seen)
+def skill_mixture(codes, weights, maps, seen_at, positions, directions, a):  # pragma: no cover - compiled
+    """sum_k weights[k] * onehot(action of option k) for agent ``a``, normalised: the teacher's pi_T in
+    one call (``maps``, ``seen_at``: every agent's memory; few arguments, as each costs dispatch time)."""
+    actions = skill_actions_kernel(codes, maps[a], positions[a, 0], positions[a, 1], directions[a], positions,
+                                   seen_at[a], True)
     out = np.zeros(7, dtype=np.float64)
     for k in range(actions.shape[0]):
         out[actions[k]] += weights[k]
