@@ -188,6 +188,26 @@ def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
+def write_timing(path: Path, command: str, now: dict[str, float], groups: list[dict[str, Any]],
+                 datasets: list[Path]) -> None:
+    """How long the table took, whatever number of invocations it was run in: the training time
+    summed over its runs (from their metrics), the LLM time summed over the transcripts, and each
+    invocation's wall time."""
+    import duckdb
+
+    history = json.loads(path.read_text()).get("invocations", []) if path.is_file() else []
+    history.append({"at": time.strftime("%Y-%m-%d %H:%M:%S"), **{k: round(v, 1) for k, v in now.items()}})
+    llm = 0.0
+    for d in datasets:
+        if any((d / "transcripts").glob("*.parquet")):
+            llm += duckdb.sql(f"select sum(latency_s) from '{d}/transcripts/*.parquet'").fetchall()[0][0] or 0.0
+    train = sum(sum(v for v in g.get("train_seconds_per_seed", []) if not math.isnan(v)) for g in groups)
+    blob = {"command": command, "train_seconds_all_runs": round(train), "llm_seconds_all_labels": round(llm),
+            "note": "runs train --jobs at a time, one core each; wall time is about train / jobs + llm",
+            "invocations": history}
+    path.write_text(json.dumps(blob, indent=2) + "\n")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", type=Path)
@@ -253,8 +273,8 @@ def main() -> None:
         for env in dict.fromkeys(g["env"] for g in rep.groups):
             quality_plot([g for g in rep.groups if g["env"] == env], results / f"quality-{env}.png")
     timing["total_s"] = time.perf_counter() - started
-    command = f"python experiments/run.py {args.experiment} --jobs {args.jobs}"
-    (results / "timing.json").write_text(json.dumps({"command": command, **timing}, indent=2) + "\n")
+    write_timing(results / "timing.json", f"python experiments/run.py {args.experiment} --jobs {args.jobs}", timing,
+                 rep.groups, [data[env][0] for env in exp["envs"]])
     print(rep.markdown)
     print(f"timing: {json.dumps(timing)}\nwrote {results}")
 

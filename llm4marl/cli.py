@@ -376,11 +376,14 @@ def evaluate(
     oracle: Annotated[bool, typer.Option("--oracle", help="Evaluate the scripted chooser (with --env).")] = False,
     env: Annotated[str | None, typer.Option("--env", "-e", help="Env id, for --teacher CONTROL and --oracle.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Where eval.json goes (--teacher, --oracle).")] = None,
+    teacher_id: Annotated[str | None, typer.Option(help="--teacher DATA: which of its teachers, if it has several.")
+                          ] = None,
 ) -> None:
     """Evaluate a trained policy, the teacher alone, or the scripted chooser on fixed seeds.
 
-    Prints a table and writes eval.json (success rate with its 95 % interval, mean return, episode
-    length; greedy and sampled), which `llm4marl report` reads.
+    Success rate with its 95 % interval, mean return and episode length, greedy and sampled.
+
+    Prints a table and writes eval.json, which `llm4marl report` reads.
     """
     from llm4marl.distill import evaluate as ev
 
@@ -396,7 +399,7 @@ def evaluate(
             from llm4marl.datasets.store import Dataset
 
             env_id = Dataset.open(Path(teacher)).manifest["env"]["id"]
-            results = ev.evaluate_teacher(env_id, Path(teacher), "labels", episodes, seed)
+            results = ev.evaluate_teacher(env_id, Path(teacher), "labels", episodes, seed, teacher_id)
             meta = {"teacher": teacher}
         elif env is None:
             raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle, oracle:P) and "

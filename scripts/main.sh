@@ -34,7 +34,8 @@ llm4marl sql "$DATA" "select l.round, round(avg((l.choice = o.oracle_option)::in
                              count(*) as agent_steps
                       from labels l join observations o using (context_id, agent) group by l.round order by 1"
 echo "Where debate changed an agent's mind:"
-llm4marl sql "$DATA" "select text, choices from debate where changed order by text limit 10"
+llm4marl sql "$DATA" "select text, choices, count(*) as contexts from debate where changed
+                      group by all order by contexts desc, text limit 8"
 
 echo
 echo "Training MAPPO+LLM and plain MAPPO side by side ($STEPS env steps each; logs in $RUNS/*.log):"

@@ -86,6 +86,9 @@ def run_figures(run: Run) -> dict[str, float]:
         tail = [s for s in success[-FINAL_ITERATIONS:] if not math.isnan(s)]
         out["final_success"] = float(np.mean(tail)) if tail else math.nan
         out["env_steps"] = float(x[-1])
+        cfg = run.config or {}
+        per_iteration = cfg.get("num_envs", 16) * cfg.get("rollout_steps", 128)
+        out["train_seconds"] = float(sum(per_iteration / r["sps"] for r in run.metrics if r["sps"] > 0))
         taught = [r["label_hit_rate"] for r in run.metrics if r["teacher_coef"] > 0 and not math.isnan(
             r["label_hit_rate"])]
         if taught:
@@ -193,8 +196,12 @@ def plot(groups: Sequence[tuple[dict[str, Any], Sequence[Run]]], path: Path, smo
             if len(trained) > 1:
                 ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.15, linewidth=0)
     env = groups[0][0]["env"]
+    from matplotlib.ticker import FuncFormatter
+
+    steps = FuncFormatter(lambda v, _: f"{v / 1e6:g}M" if v >= 1e6 else f"{v / 1e3:g}k" if v else "0")
     for ax, title in zip(axes, ("training success rate", "training return (mean over agents)"), strict=True):
         ax.set_xlabel("env steps")
+        ax.xaxis.set_major_formatter(steps)
         ax.set_title(f"{env}: {title}")
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.02, 1.02)
