@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from llm4marl.distill import metrics as M
 from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 
 TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
@@ -49,18 +50,8 @@ def speed(args: argparse.Namespace) -> None:
         print(f"  teacher {name:<8} {r:>7,.0f} env-steps/s{extra}")
 
 
-SMOOTH = 5  # iterations: one iteration holds few episodes early on, so a single one is noise
-
-
 def steps_to(rows: list[dict], level: float) -> float:
-    """Env steps at which the success rate, averaged over the last SMOOTH iterations, first
-    reaches ``level``."""
-    rates = [row["success_rate"] for row in rows]
-    for i in range(SMOOTH - 1, len(rows)):
-        window = [r for r in rates[i - SMOOTH + 1 : i + 1] if not math.isnan(r)]
-        if window and sum(window) / len(window) >= level:
-            return rows[i]["env_steps"]
-    return math.nan
+    return M.steps_to([r["env_steps"] for r in rows], [r["success_rate"] for r in rows], level)
 
 
 def curves(args: argparse.Namespace) -> None:
@@ -85,7 +76,7 @@ def curves(args: argparse.Namespace) -> None:
         s90 = [steps_to(r, 0.9) for r in runs]
         final = [float(np.nanmean([x["success_rate"] for x in r[-10:]])) for r in runs]
         mean = [float(np.nanmean([x["success_rate"] for x in r])) for r in runs]
-        med = lambda xs: float(np.median([x if not math.isnan(x) else math.inf for x in xs]))  # noqa: E731
+        med = M.median_steps
         summary[name] = {"steps_to_50": s50, "steps_to_90": s90, "final_success": final, "mean_success": mean}
         print(f"{name:<10}{med(s50):>14,.0f}{med(s90):>14,.0f}{np.mean(final):>15.2f}{np.mean(mean):>14.2f}   "
               + ", ".join("never" if math.isnan(x) else f"{x:,.0f}" for x in s90))

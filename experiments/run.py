@@ -214,8 +214,14 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="runs trained at once (one core each)")
     parser.add_argument("--runs", type=Path, default=None, help="default: runs/<name>")
     parser.add_argument("--results", type=Path, default=None, help="default: docs/results/<name>")
+    parser.add_argument("--envs", nargs="+", default=None, help="only these of the file's envs (a partial table)")
     args = parser.parse_args()
     exp = tomllib.loads(args.experiment.read_text())
+    if args.envs:
+        unknown = set(args.envs) - set(exp["envs"])
+        if unknown:
+            parser.error(f"{', '.join(sorted(unknown))} not in {args.experiment}: it has {', '.join(exp['envs'])}")
+        exp["envs"] = args.envs
     name = exp["name"]
     runs = args.runs or ROOT / "runs" / exp.get("runs", name)  # experiments may share runs (quality, marl)
     results = args.results or ROOT / "docs" / "results" / name
