@@ -180,6 +180,9 @@ def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
         ax.set_xlabel("teacher's mean probability on the scripted chooser's option")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
+    from matplotlib.ticker import FuncFormatter
+
+    axes[0].yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1e3:g}k"))
     axes[0].legend(fontsize=7, loc="best")
     fig.text(0.5, -0.02, "small dots: single seeds (a seed that never reached 90 % is not drawn)", ha="center",
              fontsize=8)
