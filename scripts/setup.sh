@@ -6,7 +6,7 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv and installing llm4marl (the first time builds llama-cpp-python: ~5 min)" >&2
   python3 -m venv .venv
-  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q --upgrade pip > /dev/null 2>&1 || true  # an old pip still works
 fi
 log=$(mktemp)  # pip's chatter (build-backend notices) is shown only if the install fails
 if ! .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]" > "$log" 2>&1; then
