@@ -21,6 +21,7 @@ Teachers in the tables:
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import math
 import re
@@ -70,11 +71,21 @@ def train_and_eval(cfg_json: dict[str, Any], episodes: int) -> tuple[str, float,
     """Train (or resume, or skip when complete) one run, then evaluate it. Runs in a worker process."""
     import torch
 
-    from llm4marl.distill.evaluate import EVAL_FILE, evaluate_run
-    from llm4marl.distill.train import CONFIG, LATEST, METRICS, TrainConfig, train
+    from llm4marl.distill.train import TrainConfig
 
     torch.set_num_threads(1)  # one core per run: the pool runs as many as there are cores
     cfg = TrainConfig.from_json(cfg_json)
+    out = cfg.out
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.lock", "w") as lock:  # tables share runs: never train one twice at once
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _train_and_eval(cfg, episodes)
+
+
+def _train_and_eval(cfg: Any, episodes: int) -> tuple[str, float, float]:
+    from llm4marl.distill.evaluate import EVAL_FILE, evaluate_run
+    from llm4marl.distill.train import CONFIG, LATEST, METRICS, train
+
     out = cfg.out
     per = cfg.num_envs * cfg.rollout_steps
     total = math.ceil(cfg.total_steps / per)
