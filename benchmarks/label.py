@@ -6,9 +6,11 @@ With the embedded model, in one process:
 - raw: llama.cpp evaluating the same tokens (each label's prompt followed by its options' tokens,
   decoded from an empty cache in full batches), measured right after on the same prompts;
 - their ratio (goal <= 1.5);
-- sample mode (10 samples) per label, and the cost factor of debate (2 rounds against 1).
+- sample mode (10 samples) per label, and the cost factor of debate (2 rounds against 1);
+- reuse: the same situations (2 rounds) labelled with every prompt asked each time it occurs
+  against each distinct prompt asked once (the default), alternately, with the calls each made.
 
-    python benchmarks/label.py [--contexts 12]
+    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60]
 """
 
 from __future__ import annotations
@@ -21,9 +23,32 @@ from pathlib import Path
 
 import duckdb
 
+from llm4marl.datasets.store import Dataset
 from llm4marl.pipeline.backends import LlamaCppBackend
 from llm4marl.pipeline.collect import CollectConfig, collect
-from llm4marl.pipeline.label import LabelConfig, label
+from llm4marl.pipeline.label import LabelConfig, distinct_contexts, label, make_spec
+from llm4marl.pipeline.prompt import load_template, task_for
+from llm4marl.pipeline.teacher import Teacher
+
+
+class _Forget(dict):
+    """A teacher memory that keeps nothing: every prompt is asked each time it occurs."""
+
+    def __setitem__(self, key, value) -> None:
+        pass
+
+
+def reuse_seconds(backend: LlamaCppBackend, data: Path, contexts: int, reuse: bool) -> tuple[float, int]:
+    template = load_template("kshot")
+    spec = make_spec(LabelConfig(data=data, rounds=2), template, backend.name, backend.sha256)
+    teacher = Teacher(backend, template, spec, task_for("redbluedoors", {}))
+    if not reuse:
+        teacher._answers = _Forget()
+    items = list(distinct_contexts(Dataset.open(data)).items())[:contexts]
+    start, calls = time.perf_counter(), 0
+    for cid, (texts, options) in items:
+        calls += len(teacher.label(cid, texts, options).calls)
+    return time.perf_counter() - start, calls
 
 
 def raw_seconds(backend: LlamaCppBackend, data: Path) -> tuple[float, int]:
@@ -44,6 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--contexts", type=int, default=12)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--reuse-contexts", type=int, default=60)
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp())
     base = tmp / "base"
@@ -69,13 +95,21 @@ def main() -> None:
     two, n2, _ = run("debate", rounds=2)
     one, n1, _ = run("single", rounds=1)
     sample, ns, _ = run("sample", rounds=1, mode="sample", samples=10)
+    every, reused = [], []
+    for _ in range(args.repeats):
+        every.append(reuse_seconds(backend, base, args.reuse_contexts, reuse=False))
+        reused.append(reuse_seconds(backend, base, args.reuse_contexts, reuse=True))
     print(f"{args.contexts} contexts of RedBlueDoors-6x6, embedded {backend.name}, {backend.n_threads} threads")
-    print(f"score mode       {min(per_label):.3f} s per (agent, round) label")
+    print(f"score mode       {min(per_label):.3f} s per (agent, round) label (every label asked: see reuse)")
     print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
     print(f"ratio            {min(ratios):.2f}  (runs: {', '.join(f'{x:.2f}' for x in ratios)}; goal <= 1.5)")
     print(f"sample mode      {sample / ns:.3f} s per label (10 samples)")
     print(f"debate           {two / one:.2f}x the time of one round for the same contexts "
           f"({n2 / n1:.0f}x the labels)")
+    (t_every, c_every), (t_reuse, c_reuse) = min(every), min(reused)
+    print(f"reuse            {t_every / t_reuse:.2f}x faster on {args.reuse_contexts} situations, 2 rounds: "
+          f"{c_every} calls in {t_every:.0f} s asking every prompt, {c_reuse} in {t_reuse:.0f} s asking each once "
+          f"(runs: {', '.join(f'{a[0]:.0f}/{b[0]:.0f} s' for a, b in zip(every, reused, strict=True))})")
 
 
 if __name__ == "__main__":

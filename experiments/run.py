@@ -62,7 +62,7 @@ def make_data(exp: dict[str, Any], env: str, runs: Path) -> tuple[Path, str | No
     settings = {k: v for k, v in stage(exp, env, "label").items() if k != "enabled"}
     lab = label(LabelConfig(data=data, **settings))
     print(f"[{env}] label: {lab.contexts_labelled} new contexts ({lab.contexts_done_before} labelled before), "
-          f"{lab.llm_calls} LLM calls in {time.perf_counter() - t:.0f}s", flush=True)
+          f"{lab.llm_calls} LLM calls ({lab.reused} answers reused) in {time.perf_counter() - t:.0f}s", flush=True)
     return data, lab.teacher_id
 
 

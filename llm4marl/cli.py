@@ -206,9 +206,10 @@ def label(
             err_console.print(f"[yellow]interrupted:[/] whole batches are kept in {data}; rerun to resume.")
             raise typer.Exit(130) from None
     invalid = f", {result.invalid} with no valid reply (uniform)" if result.invalid else ""
+    reused = f" ({result.reused} answers reused from identical prompts)" if result.reused else ""
     console.print(
         f"[green]teacher {result.teacher_id}[/]: labelled {result.contexts_labelled} contexts with "
-        f"{result.llm_calls} LLM calls in {result.seconds:.1f}s{invalid}; {result.contexts_done_before} were "
+        f"{result.llm_calls} LLM calls{reused} in {result.seconds:.1f}s{invalid}; {result.contexts_done_before} were "
         f"already labelled; {result.contexts_total} in this shard.")
 
 

@@ -23,6 +23,7 @@ from llm4marl.pipeline.backends import LlamaCppBackend, default_model_path
 from llm4marl.pipeline.collect import CollectConfig, collect
 from llm4marl.pipeline.label import LabelConfig, distinct_contexts, label, teacher_distributions
 from llm4marl.pipeline.prompt import load_template, task_for
+from llm4marl.pipeline.teacher import Teacher, TeacherSpec
 
 
 @pytest.fixture(scope="session")
@@ -65,8 +66,10 @@ def test_label_a_small_dataset(tiny, tmp_path, llm):
         assert tuple(options) == contexts[cid][1][agent]  # only admissible options get mass
         assert abs(sum(probs) - 1) < 1e-6 and min(probs) >= 0
         assert choice == options[int(np.argmax(probs))] and round_ in (1, 2)
-    calls = duckdb.sql(f"select count(*), min(prompt_tokens) from '{data}/transcripts/*.parquet'").fetchall()[0]
-    assert calls[0] == result.llm_calls == len(rows) and calls[1] > 50
+    calls = duckdb.sql(f"""select count(*), min(prompt_tokens), count(distinct prompt)
+                           from '{data}/transcripts/*.parquet'""").fetchall()[0]
+    assert calls[0] == result.llm_calls == len(rows) - result.reused and calls[1] > 50
+    assert calls[2] == calls[0]  # no prompt is asked twice
     # round 2 prompts carry the other agent's round-1 choice
     debate = duckdb.sql(f"""select prompt from '{data}/transcripts/*.parquet' where round = 2 and agent = 0
                             limit 1""").fetchall()[0][0]
@@ -89,6 +92,29 @@ def test_label_a_small_dataset(tiny, tmp_path, llm):
     r1, r2 = [r[4] for r in rows if r[0] == cid and r[1] == agent]
     assert last[(cid, agent)][1] == pytest.approx(r2) and mean[(cid, agent)][1] == pytest.approx(
         (np.array(r1) + np.array(r2)) / 2)
+
+
+def test_reused_answers_are_the_answers(small_dataset, tmp_path, llm):
+    """A situation whose agents' prompts were all asked before gets exactly what asking again gives;
+    a resumed run asks no prompt the first run asked."""
+    data = _copy(small_dataset, tmp_path, "reuse")
+    first = label(LabelConfig(data=data, rounds=2, limit=6), backend=llm)
+    second = label(LabelConfig(data=data, rounds=2, limit=14), backend=llm)
+    assert first.reused + second.reused > 0
+    calls = f"'{data}/transcripts/*.parquet'"
+    n, distinct = duckdb.sql(f"select count(*), count(distinct prompt) from {calls}").fetchall()[0]
+    assert n == distinct == first.llm_calls + second.llm_calls
+    asked = {c for (c,) in duckdb.sql(f"select context_id from {calls}").fetchall()}
+    contexts = distinct_contexts(Dataset.open(data))
+    stored = {(r[0], r[1], r[2]): r[4] for r in _labels(data)}
+    reused = [cid for cid in {k[0] for k in stored} if cid not in asked]
+    assert reused
+    fresh = Teacher(llm, load_template("kshot"), TeacherSpec(**{
+        k: v for k, v in next(iter(Dataset.open(data).manifest["teachers"].values())).items()
+        if k in TeacherSpec.__dataclass_fields__}), task_for("redbluedoors", {}))
+    for cid in reused[:2]:
+        for lab in fresh.label(cid, *contexts[cid]).labels:
+            assert lab.probs == pytest.approx(stored[(cid, lab.agent, lab.round)], abs=1e-6)
 
 
 def test_sample_mode_is_seeded(tiny, tmp_path, llm):

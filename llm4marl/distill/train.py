@@ -415,7 +415,7 @@ class _Refresher:
         self.pending[tracker.context_id] = (seen + 1, texts, options)
 
     def refresh(self, table: dict) -> int:
-        from llm4marl.pipeline.label import label_contexts, teacher_from_manifest
+        from llm4marl.pipeline.label import label_contexts, remember_stored, teacher_from_manifest
         from llm4marl.pipeline.teacher import aggregate
 
         if not self.pending or self.per_iteration <= 0:
@@ -424,6 +424,7 @@ class _Refresher:
         self.pending = {}
         if self._teacher is None:
             self._teacher = teacher_from_manifest(self.store, self.teacher_id)
+            remember_stored(self.store, self._teacher)
         results = label_contexts(self.store, self._teacher, [(cid, texts, opts) for cid, (_, texts, opts) in ranked])
         for result in results:
             per_agent: dict[int, list] = {}

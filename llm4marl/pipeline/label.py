@@ -36,7 +36,7 @@ from llm4marl.pipeline.backends import (
     embedded_sha256,
     file_sha256,
 )
-from llm4marl.pipeline.prompt import Template, load_template, task_for
+from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for
 from llm4marl.pipeline.teacher import AGGREGATES, ContextLabel, Teacher, TeacherSpec, aggregate, spec_dict
 
 BACKENDS = ("llama", "openai")
@@ -77,6 +77,7 @@ class LabelResult:
     contexts_labelled: int   # by this run
     invalid: int             # contexts with no valid reply (sample mode), labelled uniform
     llm_calls: int
+    reused: int              # (agent, round) answers reused from an identical prompt (score mode)
     seconds: float
     manifest: dict[str, Any]
 
@@ -233,18 +234,43 @@ def label(
             "backend": config.backend, "model_path": None if model_path is None else str(Path(model_path).resolve()),
             "base_url": config.base_url, "model_name": config.model_name, "n_ctx": config.n_ctx})
         entry["aggregate"] = config.aggregate
-    calls = labelled = invalid = 0
+    calls = labelled = invalid = reused = 0
     if todo:
         if backend is None:
             backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
         teacher = Teacher(backend, template, spec, task)
+        remember_stored(dataset, teacher)
         _check_prompt_lengths(teacher, contexts, todo, spec)
         results = label_contexts(dataset, teacher, [(cid, *contexts[cid]) for cid in todo],
                                  config.batch_contexts, on_progress)
         labelled, invalid = len(results), sum(not r.valid for r in results)
-        calls = sum(len(r.calls) for r in results)
-    return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls,
+        calls, reused = sum(len(r.calls) for r in results), sum(r.reused for r in results)
+    return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls, reused,
                        time.perf_counter() - started, dataset.manifest)
+
+
+def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
+    """Prime a score-mode teacher with every answer its labels in ``dataset`` hold (a resumed or
+    extended run, a refresh during training asks no prompt twice). Returns how many."""
+    if teacher.spec.mode != "score":
+        return 0
+    tid = teacher.spec.teacher_id
+    rows: dict[str, list[dict]] = {}
+    for path in dataset.part_paths(LABELS):
+        m = LABEL_PART_RE.match(path.name)
+        if m and m["teacher"] == tid:
+            for row in pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs", "choice",
+                                                    "text"]).to_pylist():
+                rows.setdefault(row["context_id"], []).append(row)
+    n = 0
+    for context in rows.values():
+        choices = {(r["round"], r["agent"]): r["choice"] for r in context}
+        for r in context:
+            previous = {a: c for (round_, a), c in choices.items() if round_ == r["round"] - 1}
+            debate = debate_lines(previous, r["agent"]) if r["round"] > 1 else ""
+            teacher.remember(r["agent"], r["text"], tuple(r["options"]), debate, r["probs"])
+            n += 1
+    return n
 
 
 def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, list[str], list[tuple[str, ...]]]],

@@ -12,6 +12,12 @@ Two ways to get the distribution over an agent's admissible options:
   asked again up to ``max_retries`` times (bounded); frequencies are the probabilities. A situation
   with no valid reply at all falls back to uniform and is marked invalid.
 
+Score mode is deterministic, so an (agent, text, options, debate) prompt already answered is never
+asked again: its answer is reused (``remember`` primes the teacher with what a dataset already holds).
+Many joint situations share one agent's view (RedBlueDoors-6x6: 218 round-1 rows, 24 distinct
+prompts), so this cuts the calls several times over without changing a label. Sample mode seeds its
+replies per situation and always asks.
+
 Debate: in round r > 1 agent i's prompt carries "Agent j performs X." for every other agent j, X being
 j's most probable option in round r - 1. Every round is kept; ``aggregate`` (last | mean) says which
 distribution the teacher is (the mean over rounds is the voting baseline debate must beat).
@@ -102,6 +108,7 @@ class ContextLabel:
     context_id: str
     labels: list[AgentLabel] = field(default_factory=list)
     calls: list[Call] = field(default_factory=list)
+    reused: int = 0  # (agent, round) answers taken from an identical prompt asked before
 
     @property
     def valid(self) -> bool:
@@ -139,6 +146,12 @@ class Teacher:
             raise UserError(f"score mode needs log-probabilities, which {backend.name} (an HTTP backend) does not "
                             "return; use --mode sample.")
         self.backend, self.template, self.spec, self.task = backend, template, spec, task
+        self._answers: dict[tuple[int, str, tuple[str, ...], str], list[float]] = {}
+
+    def remember(self, agent: int, text: str, options: tuple[str, ...], debate: str, probs: list[float]) -> None:
+        """Score mode: the answer to the prompt of (agent, text, options, debate) is ``probs``."""
+        if self.spec.mode == "score":
+            self._answers[(agent, text, tuple(options), debate)] = list(probs)
 
     def prompt(self, observation: str, agent: int, options: tuple[str, ...], debate: str) -> str:
         return self.template.render(self.task, observation, agent, options, debate)
@@ -207,7 +220,13 @@ class Teacher:
             for agent, (text, opts) in enumerate(zip(texts, options, strict=True)):
                 debate = debate_lines(previous, agent) if round_ > 1 else ""
                 if self.spec.mode == "score":
-                    probs, valid = self._score(context_id, agent, round_, text, opts, debate, out.calls), True
+                    key, valid = (agent, text, tuple(opts), debate), True
+                    probs = self._answers.get(key)
+                    if probs is None:
+                        probs = self._answers[key] = self._score(context_id, agent, round_, text, opts, debate,
+                                                                 out.calls)
+                    else:
+                        out.reused += 1
                 else:
                     probs, valid = self._sample(context_id, agent, round_, text, opts, debate, out.calls)
                 label = AgentLabel(agent, round_, opts, probs, valid)
