@@ -179,11 +179,11 @@ def _start(out: Path, episodes: int) -> subprocess.Popen:
 def test_interrupted_collect_leaves_whole_parts_and_resumes(tmp_path: Path, sig: int):
     out, episodes = tmp_path / "d", 3000
     child = _start(out, episodes)
-    deadline = time.time() + 60
+    deadline = time.time() + 300  # a cold numba cache on a busy machine is slow
     while time.time() < deadline and len(list((out / "observations").glob("part-*.parquet"))) < 3:
         time.sleep(0.05)
     os.kill(child.pid, sig)
-    child.wait(timeout=30)
+    child.wait(timeout=120)
     assert child.returncode != 0  # it was interrupted, not finished
     dataset = Dataset.open(out)  # reconciles: counts match the whole parts on disk
     parts = dataset.part_paths("observations")

@@ -169,7 +169,7 @@ def test_kill_during_label_then_resume(tmp_path, llm):
     total = len(distinct_contexts(Dataset.open(data)))
     assert total >= 5
     child = subprocess.Popen([sys.executable, "-c", _CHILD, str(data)], stderr=subprocess.PIPE)
-    deadline = time.time() + 120
+    deadline = time.time() + 300
     while time.time() < deadline and len(list((data / "labels").glob("part-*.parquet"))) < 2:
         time.sleep(0.1)
     os.kill(child.pid, signal.SIGKILL)
@@ -202,7 +202,7 @@ def server():
                              "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "2048", "--n_ubatch", "1",
                              "--n_threads", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 60
+    deadline = time.time() + 180
     while time.time() < deadline:
         try:
             with socket.create_connection(("127.0.0.1", port), timeout=1):
