@@ -177,7 +177,7 @@ def _start(out: Path, episodes: int) -> subprocess.Popen:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_interrupted_collect_leaves_whole_parts_and_resumes(tmp_path: Path, sig: int):
-    out, episodes = tmp_path / "d", 3000
+    out, episodes = tmp_path / "d", 10_000  # long enough that a starved parent signals before it ends
     child = _start(out, episodes)
     deadline = time.time() + 300  # a cold numba cache on a busy machine is slow
     while time.time() < deadline and len(list((out / "observations").glob("part-*.parquet"))) < 3:
