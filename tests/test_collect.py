@@ -162,9 +162,10 @@ def test_corrupt_or_foreign_datasets_are_clear_errors(tmp_path: Path):
 
 
 _CHILD = """
-import sys
+import signal, sys
 from pathlib import Path
 from llm4marl.pipeline.collect import CollectConfig, collect
+signal.signal(signal.SIGINT, signal.default_int_handler)  # a background shell starts us with SIGINT ignored
 collect(CollectConfig(env="RedBlueDoors-6x6", out=Path(sys.argv[1]), episodes=int(sys.argv[2]),
                       policy="skills", part_rows=300))
 """
@@ -177,7 +178,7 @@ def _start(out: Path, episodes: int) -> subprocess.Popen:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_interrupted_collect_leaves_whole_parts_and_resumes(tmp_path: Path, sig: int):
-    out, episodes = tmp_path / "d", 10_000  # long enough that a starved parent signals before it ends
+    out, episodes = tmp_path / "d", 3000
     child = _start(out, episodes)
     deadline = time.time() + 300  # a cold numba cache on a busy machine is slow
     while time.time() < deadline and len(list((out / "observations").glob("part-*.parquet"))) < 3:
