@@ -51,7 +51,8 @@ def speed(args: argparse.Namespace) -> None:
 
 
 def steps_to(rows: list[dict], level: float) -> float:
-    return M.steps_to([r["env_steps"] for r in rows], [r["success_rate"] for r in rows], level)
+    return M.steps_to([r["env_steps"] for r in rows], [r["success_rate"] for r in rows], level,
+                      episodes=[r["episodes"] for r in rows])
 
 
 def curves(args: argparse.Namespace) -> None:

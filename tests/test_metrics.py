@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from llm4marl.distill import metrics as M
@@ -52,6 +53,40 @@ def test_steps_to_needs_a_full_smoothed_window():
     # the first point alone (one lucky iteration) does not count: its window is not full
     assert M.steps_to([1, 2], [1.0, 0.0], 0.5, window=2) == 2  # (1 + 0) / 2 = .5 at x = 2
     assert math.isnan(M.steps_to([1, 2], [1.0, 0.0], 0.6, window=2))
+
+
+def test_smooth_weighted_by_episodes():
+    y = [1.0, math.nan, 0.0, 0.5]
+    w = [1, 0, 3, 2]
+    # window 2: [1] -> 1; [1, -] -> 1; [-, 0] -> 0; (0*3 + .5*2)/5 = .2
+    assert M.smooth(y, 2, w) == pytest.approx([1.0, 1.0, 0.0, 0.2])
+    assert M.smooth(y, 2) == pytest.approx([1.0, 1.0, 0.0, 0.25])  # unweighted: (0 + .5) / 2
+    assert np.isnan(M.smooth([math.nan, 1.0], 1, [0, 0])).all()  # no episodes: no rate
+    # min_weight: the window reaches back until it holds 4 episodes (NaN before it can):
+    # at 2 it needs 0..2, (1 + 0 * 3) / 4; at 3 it needs 2..3, (0 * 3 + .5 * 2) / 5
+    assert M.smooth(y, 1, w, min_weight=4) == pytest.approx([math.nan, math.nan, 0.25, 0.2], nan_ok=True)
+
+
+def test_steps_to_weighs_points_by_their_finished_episodes():
+    x = [100, 200, 300, 400, 500, 600, 700]
+    # long episodes: most iterations finish none (NaN) or one; one lucky episode at 300
+    s = [0.0, math.nan, 1.0, math.nan, 0.0, math.nan, math.nan]
+    n = [9, 0, 1, 0, 10, 0, 0]
+    # a mean of points calls [0, -, 1] over 100..300 a 50 % rate: one episode in ten counted as half
+    assert M.steps_to(x, s, 0.5, window=3) == 300
+    # over episodes: 1 success in 20 episodes, 5 %, never 50 %
+    assert math.isnan(M.steps_to(x, s, 0.5, window=3, episodes=n))
+    assert M.steps_to(x, s, 0.05, window=3, episodes=n, min_episodes=20) == 500
+    # the window reaches back until it holds min_episodes: at 500 it needs 100..500 (20 episodes)
+    assert math.isnan(M.steps_to(x, s, 0.05, window=3, episodes=n, min_episodes=21))
+    # many episodes per point: the rate is the episode-weighted mean over the window of points
+    s2 = [0.0, 0.5, 1.0, 1.0]
+    n2 = [10, 30, 10, 30]
+    # windows of 2: (0*10 + .5*30)/40 = .375, (.5*30 + 1*10)/40 = .625, (10 + 30)/40 = 1
+    assert M.steps_to([1, 2, 3, 4], s2, 0.6, window=2, episodes=n2, min_episodes=20) == 3
+    assert M.steps_to([1, 2, 3, 4], s2, 0.7, window=2, episodes=n2, min_episodes=20) == 4
+    # a mean of points would say .75 at x = 3 for the same curve
+    assert M.steps_to([1, 2, 3, 4], s2, 0.7, window=2) == 3
 
 
 def test_median_steps_counts_never_as_infinite():

@@ -63,23 +63,41 @@ def cumulative_reward(episode_returns: Sequence[float], episodes: Sequence[float
     return float(np.sum(r[live] * w[live]))
 
 
-def smooth(y: Sequence[float], window: int) -> np.ndarray:
-    """Trailing mean over the last ``window`` points, NaNs skipped (NaN where all are NaN)."""
+def smooth(y: Sequence[float], window: int, weights: Sequence[float] | None = None,
+           min_weight: float = 0.0) -> np.ndarray:
+    """Trailing mean over the last ``window`` points, NaNs skipped (NaN where all are NaN).
+
+    With ``weights`` (e.g. each point's finished episodes, ``y`` being its mean over them) the mean
+    is weighted, zero weights skipped, and the window reaches further back until its weights sum
+    to ``min_weight`` (NaN where the whole history holds less)."""
     ya = np.asarray(y, dtype=np.float64)
+    wa = np.ones_like(ya) if weights is None else np.asarray(weights, dtype=np.float64)
+    wa = np.where(~np.isnan(ya) & (wa > 0), wa, 0.0)
+    ya = np.where(wa > 0, ya, 0.0)
     out = np.full_like(ya, np.nan)
     for i in range(len(ya)):
-        part = ya[max(0, i - window + 1) : i + 1]
-        part = part[~np.isnan(part)]
-        if len(part):
-            out[i] = part.mean()
+        start = max(0, i - window + 1)
+        while start > 0 and wa[start : i + 1].sum() < min_weight:
+            start -= 1
+        held = wa[start : i + 1].sum()
+        if held > 0 and held >= min_weight:
+            out[i] = float(np.sum(ya[start : i + 1] * wa[start : i + 1]) / held)
     return out
 
 
-def steps_to(x: Sequence[float], success: Sequence[float], level: float, window: int = 5) -> float:
-    """The first x at which the success rate, averaged over the last ``window`` points (a full
-    window: one iteration holds few episodes early on), reaches ``level``; NaN if it never does."""
+def steps_to(x: Sequence[float], success: Sequence[float], level: float, window: int = 5,
+             episodes: Sequence[float] | None = None, min_episodes: int = 20) -> float:
+    """The first x at which the training success rate over a trailing window of at least
+    ``window`` points (a full window: one iteration holds few episodes early on) reaches
+    ``level``; NaN if it never does.
+
+    Without ``episodes`` the rate is the mean of the window's points. With ``episodes`` (finished
+    episodes per point, ``success`` being each point's mean over them) it is over episodes, not
+    points, and the window reaches back until it holds at least ``min_episodes``. That is what
+    long episodes need: with 800-step episodes most iterations finish none or one, and one lucky
+    episode would otherwise move a mean of points past every level at once."""
     xa = np.asarray(x, dtype=np.float64)
-    s = smooth(success, window)
+    s = smooth(success, window) if episodes is None else smooth(success, window, episodes, min_episodes)
     for i in range(window - 1, len(xa)):
         if not math.isnan(s[i]) and s[i] >= level:
             return float(xa[i])

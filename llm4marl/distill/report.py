@@ -8,7 +8,8 @@ level: the median, a seed that never got there counting as never).
 
 Columns (per group): seeds; AULC of the training return curve and its normalised value (the
 paper's metric, :mod:`llm4marl.distill.metrics`); cumulative training reward; env steps to 50/80/90 %
-training success (smoothed over 5 iterations); final training success (last 10 iterations); eval
+training success (over the episodes of the last 5 iterations, at least 20 episodes); final
+training success (over the episodes of the last 10 iterations); eval
 success rate (greedy, with the seeds' spread) and eval mean return; the share of teacher-taught
 agent-steps whose situation had a label (while lambda > 0).
 """
@@ -33,6 +34,7 @@ from llm4marl.errors import UserError
 
 LEVELS = (0.5, 0.8, 0.9)
 FINAL_ITERATIONS = 10
+MIN_EPISODES = 20  # a training success rate (steps to a level, the curves) is over at least this many episodes
 
 
 def max_return(env_id: str, env_kwargs: dict[str, Any] | None = None) -> float:
@@ -80,11 +82,15 @@ def run_figures(run: Run) -> dict[str, float]:
         top = max_return(run.env, (run.config or {}).get("env_kwargs"))
         out["aulc"] = M.aulc(x, ret)
         out["normalised_aulc"] = M.normalised_aulc(x, ret, top)
-        out["cumulative_reward"] = M.cumulative_reward(ret, [r["episodes"] for r in run.metrics])
+        finished = [r["episodes"] for r in run.metrics]
+        out["cumulative_reward"] = M.cumulative_reward(ret, finished)
         for level in LEVELS:
-            out[f"steps_to_{round(level * 100)}"] = M.steps_to(x, success, level)
-        tail = [s for s in success[-FINAL_ITERATIONS:] if not math.isnan(s)]
-        out["final_success"] = float(np.mean(tail)) if tail else math.nan
+            out[f"steps_to_{round(level * 100)}"] = M.steps_to(x, success, level, episodes=finished,
+                                                               min_episodes=MIN_EPISODES)
+        last = zip(success[-FINAL_ITERATIONS:], finished[-FINAL_ITERATIONS:], strict=True)
+        tail = [(s, n) for s, n in last if n > 0 and not math.isnan(s)]
+        out["final_success"] = (float(sum(s * n for s, n in tail) / sum(n for _, n in tail)) if tail
+                                else math.nan)  # over the episodes the last iterations finished
         out["env_steps"] = float(x[-1])
         cfg = run.config or {}
         per_iteration = cfg.get("num_envs", 16) * cfg.get("rollout_steps", 128)
@@ -161,9 +167,10 @@ def markdown(groups: Sequence[dict[str, Any]], extra_columns: Sequence[tuple[str
         for g in (g for g in groups if g["env"] == env):
             lines.append(f"| {g['label']} | " + " | ".join(cell(g, k) for _, k in columns) + " |")
         lines.append("")
-    lines += ["Steps to a level: median over seeds of the first env step where training success (mean of the last "
-              "5 iterations) reaches it; (k/n): seeds that got there. Eval success: mean over seeds "
-              "[lowest, highest seed]. Normalised AULC: training return curve, area / (max return × steps).", ""]
+    lines += ["Steps to a level: median over seeds of the first env step where training success (over the episodes "
+              "finished in the last 5 iterations, at least 20) reaches it; (k/n): seeds that got there. "
+              "Eval success: mean over seeds [lowest, highest seed]. "
+              "Normalised AULC: training return curve, area / (max return × steps).", ""]
     return "\n".join(lines)
 
 
@@ -184,7 +191,8 @@ def plot(groups: Sequence[tuple[dict[str, Any], Sequence[Run]]], path: Path, smo
             curves = []
             for r in trained:
                 x = np.asarray([row["env_steps"] for row in r.metrics])
-                y = M.smooth([row[key] for row in r.metrics], smooth)
+                y = M.smooth([row[key] for row in r.metrics], smooth, [row["episodes"] for row in r.metrics],
+                             MIN_EPISODES)
                 ok = ~np.isnan(y)
                 curves.append(np.interp(grid, x[ok], y[ok], right=np.nan) if ok.sum() > 1 else np.full(len(grid),
                                                                                                           np.nan))
@@ -206,7 +214,8 @@ def plot(groups: Sequence[tuple[dict[str, Any], Sequence[Run]]], path: Path, smo
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.02, 1.02)
     axes[0].legend(loc="lower right", fontsize=8)
-    fig.text(0.5, -0.01, f"mean over seeds (line) and range (band); smoothed over {smooth} iterations",
+    fig.text(0.5, -0.01, f"mean over seeds (line) and range (band); each seed over the episodes of its last {smooth} "
+             f"iterations (at least {MIN_EPISODES} episodes)",
              ha="center", fontsize=8)
     fig.tight_layout()
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png"))
