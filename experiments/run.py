@@ -134,7 +134,7 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     from llm4marl.pipeline.quality import step_agreement
 
     ds = Dataset.open(data)
-    rows = f"read_parquet('{ds.glob('observations')}')"
+    rows = f"read_parquet({ds.sql_glob('observations')})"
     inv_k = duckdb.sql(f"select avg(1.0 / len(options)) from {rows}").fetchall()[0][0]  # uniform's expected top-1
     out = {}
     for m in [*exp.get("method", []), *exp.get("alone", [])]:

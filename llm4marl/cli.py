@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import io
 import json
+import logging
 import sys
 import time
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 from rich.text import Text
@@ -43,10 +45,34 @@ def _user_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except UserError as e:
-            err_console.print(f"[bold red]error:[/] {e}", highlight=False)
+            err_console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False)
             raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+class _Progress(Progress):
+    """A progress bar that shows up at its first update: an error before any work is one line."""
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def update(self, *args: Any, **kwargs: Any) -> None:
+        if not self.live.is_started:
+            self.start()
+        super().update(*args, **kwargs)
+
+
+class _ConsoleLog(logging.Handler):
+    """The library's warnings, printed above any live progress bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        err_console.print(f"[yellow]warning:[/] {record.getMessage()}", highlight=False)
+
+
+_library_log = logging.getLogger("llm4marl")
+_library_log.addHandler(_ConsoleLog())
+_library_log.propagate = False
 
 
 def _parse_env_args(items: list[str]) -> dict[str, Any]:
@@ -114,7 +140,7 @@ def collect(
     config = CollectConfig(env=env, out=out, episodes=episodes, policy=policy, seed=seed,
                            env_kwargs=_parse_env_args(env_arg or []), option_steps=option_steps,
                            primitive_prob=primitive_prob)
-    progress = Progress(
+    progress = _Progress(
         TextColumn("[bold]collect[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("episodes"), TextColumn("{task.fields[rate]}"), TimeElapsedColumn(),
         console=err_console,
@@ -191,7 +217,7 @@ def label(
                          order_average=order_average, samples=samples, temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
                          threads=threads, limit=limit)
-    progress = Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),
+    progress = _Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),
                         TextColumn("{task.fields[calls]}"), TimeElapsedColumn(), console=err_console)
     with progress:
         task = progress.add_task("label", total=None, calls="")
@@ -211,6 +237,9 @@ def label(
         f"[green]teacher {result.teacher_id}[/]: labelled {result.contexts_labelled} contexts with "
         f"{result.llm_calls} LLM calls{reused} in {result.seconds:.1f}s{invalid}; {result.contexts_done_before} were "
         f"already labelled; {result.contexts_total} in this shard.")
+    for owner, n in sorted(result.elsewhere.items()):
+        console.print(f"[yellow]{n} contexts were left to another label run on this store ({owner}), which had "
+                      "claimed them; rerun after it ends to check nothing is missing.[/]")
 
 
 @app.command(epilog="""Examples:
@@ -279,8 +308,11 @@ def sql(
 """)
 @_user_errors
 def train(
-    env: Annotated[str | None, typer.Option("--env", "-e", help="Env id (not needed with --resume).")] = None,
+    env: Annotated[str | None, typer.Option(
+        "--env", "-e", help="Env id (default with --labels: the dataset's; not needed with --resume).")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run directory.")] = None,
+    env_arg: Annotated[list[str] | None, typer.Option(
+        "--env-arg", help="Env keyword argument KEY=VALUE; repeatable (default with --labels: the dataset's).")] = None,
     labels: Annotated[Path | None, typer.Option(help="A labelled dataset of the same env.")] = None,
     teacher: Annotated[str | None, typer.Option(
         help="labels | uniform | oracle | oracle:P (default: labels with --labels, else none).")] = None,
@@ -318,6 +350,12 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
+    if env_arg:
+        settings["env_kwargs"] = _parse_env_args(env_arg)
+    if "env" not in settings and settings.get("labels") is not None and resume is None:
+        from llm4marl.datasets.store import Dataset
+
+        settings["env"] = Dataset.open(Path(settings["labels"])).manifest["env"]["id"]
     if resume is not None:
         settings.setdefault("env", "-")
         settings["out"] = resume
@@ -330,7 +368,7 @@ def train(
     if settings.get("labels") is not None:
         settings["labels"] = Path(settings["labels"])
     cfg = TrainConfig(**settings)
-    progress = Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("iterations"),
+    progress = _Progress(TextColumn("[bold]train[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("iterations"),
                         TextColumn("{task.fields[live]}"), TimeElapsedColumn(), console=err_console)
     with progress:
         task = progress.add_task("train", total=None, live="")
@@ -379,6 +417,9 @@ def evaluate(
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Where eval.json goes (--teacher, --oracle).")] = None,
     teacher_id: Annotated[str | None, typer.Option(help="--teacher DATA: which of its teachers, if it has several.")
                           ] = None,
+    env_arg: Annotated[list[str] | None, typer.Option(
+        "--env-arg", help="--teacher, --oracle: env keyword argument KEY=VALUE (default with --teacher DATA: "
+        "the dataset's).")] = None,
 ) -> None:
     """Evaluate a trained policy, the teacher alone, or the scripted chooser on fixed seeds.
 
@@ -390,7 +431,10 @@ def evaluate(
 
     if sum(x is not None and x is not False for x in (run, teacher, oracle or None)) != 1:
         raise UserError("eval takes one of: a RUN directory, --teacher DATA|CONTROL, or --oracle.")
+    env_kwargs = _parse_env_args(env_arg or [])
     if run is not None:
+        if env_kwargs:
+            raise UserError("eval RUN plays the env the run was trained on; --env-arg is for --teacher and --oracle.")
         results = ev.evaluate_run(run, episodes, seed, checkpoint)
         where = run / ev.EVAL_FILE
     else:
@@ -400,16 +444,17 @@ def evaluate(
             from llm4marl.datasets.store import Dataset
 
             env_id = Dataset.open(Path(teacher)).manifest["env"]["id"]
-            results = ev.evaluate_teacher(env_id, Path(teacher), "labels", episodes, seed, teacher_id)
+            results = ev.evaluate_teacher(env or env_id, Path(teacher), "labels", episodes, seed, teacher_id,
+                                          **env_kwargs)
             meta = {"teacher": teacher}
         elif env is None:
             raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle, oracle:P) and "
                             f"--oracle need --env." if teacher else "--oracle needs --env.")
         elif teacher is not None:
-            results = ev.evaluate_teacher(env, None, teacher, episodes, seed)
+            results = ev.evaluate_teacher(env, None, teacher, episodes, seed, **env_kwargs)
             meta = {"teacher": teacher}
         else:
-            results = ev.evaluate_oracle(env, episodes, seed)
+            results = ev.evaluate_oracle(env, episodes, seed, **env_kwargs)
             meta = {"oracle": True}
         where = out / ev.EVAL_FILE
         ev.save_results(where, results, meta)
@@ -459,6 +504,116 @@ def report(
         console.print(table)
     console.print(f"wrote {out / 'report.md'}, {out / 'report.json'}"
                   + "".join(f", {p}" for p in result.pngs))
+
+
+datasets_app = typer.Typer(
+    help="Share datasets: verify | merge (and compact) | info | card.", no_args_is_help=True,
+    rich_markup_mode="rich")
+app.add_typer(datasets_app, name="datasets")
+
+
+@datasets_app.command("verify", epilog="""Examples:
+
+  llm4marl datasets verify data/rbd                  (after untarring a shared dataset, before using it)
+
+  tar xzf rbd.tar.gz && llm4marl datasets verify rbd && llm4marl sql rbd
+""")
+@_user_errors
+def datasets_verify(data: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
+    """Check a dataset without changing it: every part listed, present, readable, of the format's
+    schema and matching its sha256; no key twice; no link or odd file name. One line per problem,
+    exit 1 if any."""
+    from llm4marl.datasets.share import check
+
+    result = check(data)
+    for problem in result.problems:
+        console.print(f"problem: {problem}", markup=False, highlight=False)
+    if result.problems:
+        raise typer.Exit(1)
+    for note in result.notes:  # only on a clean dataset: a failing one shows its problems alone
+        console.print(f"note: {note}", markup=False, highlight=False)
+    console.print(f"OK: {data}: {result.summary}", markup=False, highlight=False)
+
+
+@datasets_app.command("merge", epilog="""Examples:
+
+  llm4marl datasets merge data/rbd-a data/rbd-b --out data/rbd          (two collections of one env)
+
+  llm4marl datasets merge data/rbd --out data/rbd-compact               (one source: compact it)
+
+  llm4marl datasets merge shard-*/ --out data/rbd --license cc-by-4.0
+""")
+@_user_errors
+def datasets_merge(
+    sources: Annotated[list[Path], typer.Argument(help="Dataset directories of one env (id and kwargs).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="A new (or empty) directory for the merged dataset.")],
+    license: Annotated[str | None, typer.Option(help="The merged dataset's license id (default: the sources').")
+                       ] = None,
+    part_rows: Annotated[int, typer.Option(help="Rows per part at most.")] = 200_000,
+) -> None:
+    """Merge datasets of one env into a new directory, compacted: observations in as few parts as
+    contiguous episodes allow, labels and transcripts in one part per teacher.
+
+    Merging one source into a new directory is how a dataset is compacted (and given checksums).
+    A key found twice is kept once if its contents agree, and is an error if not; a failed merge
+    leaves nothing behind.
+    """
+    from llm4marl.datasets.merge import merge
+
+    result = merge(sources, out, license=license, part_rows=part_rows)
+    dups = (f"; kept once: {result.duplicate_episodes} episodes and {result.duplicate_labels} labels found twice"
+            if result.duplicate_episodes or result.duplicate_labels else "")
+    teachers = ", ".join(f"{t} {c['contexts']} contexts" for t, c in result.labels_per_teacher.items()) or "none"
+    console.print(f"[green]merged[/] {len(result.sources)} datasets into {result.out}: {result.episodes} episodes in "
+                  f"{result.parts['observations']} parts, {result.parts['labels']} label parts (teachers: "
+                  f"{teachers}){dups}.", highlight=False)
+
+
+@datasets_app.command("info", epilog="""Examples:
+
+  llm4marl datasets info data/rbd
+""")
+@_user_errors
+def datasets_info(data: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
+    """What the dataset card says: env, runs and their commands, teachers, counts, license, size."""
+    from llm4marl.datasets.share import human_size, info
+
+    about = info(data)
+    kwargs = json.dumps(about.env.get("kwargs") or {}, sort_keys=True)
+    console.print(Text(f"{data}: {about.env.get('id')} {kwargs}, license {about.license}, schema version "
+                       f"{about.schema_version}, created by {about.created}", style="bold"))
+    console.print(Text("runs", style="bold"), Text("(none)" if not about.runs else ""))
+    for r in about.runs:
+        console.print(Text(f"  {r['run']}: {r['episodes']} episodes, from {r['created_at']}\n    {r['command']}"))
+    console.print(Text("teachers", style="bold"), Text("(none: not labelled)" if not about.teachers else ""))
+    for t in about.teachers:
+        console.print(Text(f"  {t['teacher_id']}: {t['model']} (sha256 {str(t['model_sha256'])[:12]}…), template "
+                           f"{t['prompt']} (sha256 {str(t['prompt_sha256'])[:12]}…), {t['mode']} mode, {t['rounds']} "
+                           f"rounds, aggregate {t['aggregate']}: {t['contexts']} contexts ({t['invalid_contexts']} "
+                           f"invalid), {t['llm_calls']} LLM calls\n    {t['command']}"))
+    c = about.counts
+    console.print(f"{c.get('episodes', 0)} episodes, {c.get('observation_rows', 0):,} observation rows, "
+                  f"{c.get('labels_rows', 0):,} label rows, {c.get('transcripts_rows', 0):,} transcript rows; "
+                  f"{sum(about.parts.values())} parts ({', '.join(f'{n} {t}' for t, n in about.parts.items())}), "
+                  f"{human_size(about.bytes)} on disk.", highlight=False)
+
+
+@datasets_app.command("card", epilog="""Examples:
+
+  llm4marl datasets card data/rbd --license cc-by-4.0
+
+  llm4marl datasets card data/rbd                       (rewrite README.md from the manifest)
+""")
+@_user_errors
+def datasets_card(
+    data: Annotated[Path, typer.Argument(help="Dataset directory.")],
+    license: Annotated[str | None, typer.Option(help="Set the license id (mit, cc-by-4.0, other, ...).")] = None,
+) -> None:
+    """(Re)write a dataset's card, README.md, from its manifest; --license sets its license first."""
+    from llm4marl.datasets.card import CARD, rewrite_card
+
+    manifest = rewrite_card(data, license)
+    console.print(f"wrote {data / CARD} (license {manifest.get('license', 'unknown')})", highlight=False)
 
 
 def _cell(value: Any) -> str:

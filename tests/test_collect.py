@@ -156,7 +156,8 @@ def test_corrupt_or_foreign_datasets_are_clear_errors(tmp_path: Path):
     with pytest.raises(UserError, match=re.escape(f"part {garbage} is corrupt")):
         Dataset.open(out)
     garbage.unlink()
-    assert Dataset.open(out).manifest["parts"]["observations"] == {part.name: {"rows": pq.read_metadata(part).num_rows}}
+    entry = {"rows": pq.read_metadata(part).num_rows, "sha256": hashlib.sha256(part.read_bytes()).hexdigest()}
+    assert Dataset.open(out).manifest["parts"]["observations"] == {part.name: entry}
     with pytest.raises(UserError, match="no dataset at"):
         Dataset.open(tmp_path / "missing")
 

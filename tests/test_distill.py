@@ -172,7 +172,7 @@ def test_resume_gives_the_uninterrupted_result(tmp_path: Path):
 
 
 def test_bad_inputs(labelled, tmp_path: Path):
-    with pytest.raises(UserError, match="were made for RedBlueDoors-6x6-v1, not LockedHallway-2Rooms-v1"):
+    with pytest.raises(UserError, match="were made on RedBlueDoors-6x6-v1, this run is on LockedHallway-2Rooms-v1: "):
         train(TrainConfig(env="LockedHallway-2Rooms", out=tmp_path / "x", labels=labelled, **TINY))
     with pytest.raises(UserError, match="nothing to resume"):
         train(TrainConfig(env="-", out=tmp_path / "none"), resume=True)

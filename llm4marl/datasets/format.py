@@ -23,6 +23,7 @@ MANIFEST = "manifest.json"
 OBSERVATIONS, LABELS, TRANSCRIPTS = "observations", "labels", "transcripts"
 TABLES = (OBSERVATIONS, LABELS, TRANSCRIPTS)
 PART_GLOB = "part-*.parquet"
+PART_NAME_RE = re.compile(r"^part-[A-Za-z0-9_.-]+\.parquet$")  # every part name this tool writes
 TMP_SUFFIX = ".tmp"
 
 #: Observation parts hold whole episodes of one run: ``part-{run}-e{first:06d}-{last:06d}.parquet``.

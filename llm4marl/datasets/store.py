@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import os
 import socket
@@ -24,12 +25,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from llm4marl import __version__
+from llm4marl.datasets.card import DEFAULT_LICENSE, write_card
 from llm4marl.datasets.format import (
     LABELS,
     MANIFEST,
     OBSERVATION_PART_RE,
     OBSERVATIONS,
     PART_GLOB,
+    PART_NAME_RE,
     SCHEMA_VERSION,
     TABLES,
     TMP_SUFFIX,
@@ -77,12 +80,22 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
 def atomic_write(path: Path, write: Callable[[str], None]) -> None:
     """Create ``path`` so that readers see the old file or the new one, never a part of it:
     ``write(tmp)`` fills a temporary file beside it, which is flushed to disk and renamed."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path), suffix=TMP_SUFFIX)
     os.close(fd)
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # as open() would make it: mkstemp's 0600 would hide shared datasets
         write(tmp)
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
@@ -101,14 +114,30 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 STATS_KEY = b"llm4marl.stats"
 
 
-def atomic_write_parquet(path: Path, table: pa.Table, stats: dict[str, Any] | None = None) -> None:
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def atomic_write_parquet(path: Path, table: pa.Table, stats: dict[str, Any] | None = None) -> str:
     """Write a Parquet part atomically; ``stats`` travel in its footer (the manifest can be rebuilt
-    from the parts alone)."""
+    from the parts alone). Returns the sha256 of the file written."""
     if stats is not None:
         meta = dict(table.schema.metadata or {})
         meta[STATS_KEY] = json.dumps(stats).encode()
         table = table.replace_schema_metadata(meta)
-    atomic_write(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+    digest = ""
+
+    def write(tmp: str) -> None:
+        nonlocal digest
+        pq.write_table(table, tmp, compression="zstd")
+        digest = file_sha256(tmp)
+
+    atomic_write(path, write)
+    return digest
 
 
 def _ensure_directory(root: Path) -> None:
@@ -127,6 +156,17 @@ def _ensure_directory(root: Path) -> None:
         raise UserError(f"cannot write to {root} ({e.strerror}): choose a writable --out.") from None
 
 
+def _check_part_file(path: Path) -> None:
+    """A part of a dataset is a plain file with a plain name: a shared dataset can never make a
+    stage read outside its directory (a symbolic link) or smuggle SQL into a DuckDB view (a quote)."""
+    if not PART_NAME_RE.match(path.name):
+        raise UserError(f"{path.parent} holds a part named {path.name!r}, which is not a name this tool writes "
+                        "(letters, digits, '_', '.', '-'); rename or remove it.")
+    if path.is_symlink() or not path.is_file():
+        raise UserError(f"{path} is a symbolic link or not a plain file; a dataset holds its parts as plain files "
+                        "(copy the file in place of the link, e.g. `cp --remove-destination \"$(readlink -f P)\" P`).")
+
+
 def _part_entry(path: Path) -> dict[str, Any]:
     """The manifest entry of a part, read from its footer."""
     try:
@@ -135,7 +175,7 @@ def _part_entry(path: Path) -> dict[str, Any]:
         raise UserError(f"part {path} is corrupt ({e}); delete it and rerun the stage.") from None
     kv = meta.metadata or {}
     stats = json.loads(kv[STATS_KEY]) if STATS_KEY in kv else {}
-    return {**stats, "rows": meta.num_rows}
+    return {**stats, "rows": meta.num_rows, "sha256": file_sha256(path)}
 
 
 class Dataset:
@@ -144,6 +184,7 @@ class Dataset:
     def __init__(self, root: Path, manifest: dict[str, Any]) -> None:
         self.root = root
         self.manifest = manifest
+        self._lock_depth = 0
 
     # -- lifecycle --------------------------------------------------------------------------------
     @classmethod
@@ -195,6 +236,7 @@ class Dataset:
             "created_by": f"llm4marl {__version__}",
             "created_at": now_iso(),
             "env": env,
+            "license": DEFAULT_LICENSE,
             "option_vocabulary": list(option_vocabulary),
             "runs": {},
             "parts": {t: {} for t in TABLES},
@@ -212,9 +254,18 @@ class Dataset:
     @contextlib.contextmanager
     def locked(self) -> Iterator[dict[str, Any]]:
         """Read-modify-write the manifest under an exclusive lock, so that several writers (label
-        shards, say) never lose each other's updates. Yields the freshly read manifest."""
+        shards, say) never lose each other's updates. Yields the freshly read manifest. Re-entrant:
+        a block inside another one shares its lock, and the manifest is saved when the outer ends."""
+        if self._lock_depth:
+            self._lock_depth += 1
+            try:
+                yield self.manifest
+            finally:
+                self._lock_depth -= 1
+            return
         with open(self.root / LOCK, "a+") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
+            self._lock_depth = 1
             try:
                 with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
                     self.manifest = json.loads((self.root / MANIFEST).read_text())
@@ -222,6 +273,7 @@ class Dataset:
                 self._recount()
                 self.save()
             finally:
+                self._lock_depth = 0
                 fcntl.flock(lock, fcntl.LOCK_UN)
 
     def write_part(self, table: str, name: str, data: pa.Table, stats: dict[str, Any] | None = None) -> Path:
@@ -230,9 +282,9 @@ class Dataset:
         if path.exists():
             raise FileExistsError(f"part {path} exists already")
         entry = {"rows": data.num_rows, **(stats or {})}
-        atomic_write_parquet(path, data, entry)
+        digest = atomic_write_parquet(path, data, entry)
         with self.locked() as manifest:
-            manifest["parts"][table][name] = entry
+            manifest["parts"][table][name] = {**entry, "sha256": digest}
         return path
 
     def remove_part(self, table: str, name: str) -> None:
@@ -248,6 +300,8 @@ class Dataset:
             directory = self.root / table
             listed = self.manifest.setdefault("parts", {}).setdefault(table, {})
             on_disk = {p.name: p for p in directory.glob(PART_GLOB)} if directory.is_dir() else {}
+            for path in on_disk.values():
+                _check_part_file(path)
             out[table] = (set(listed) - set(on_disk), {n: p for n, p in on_disk.items() if n not in listed})
         return out
 
@@ -299,7 +353,17 @@ class Dataset:
 
     def save(self) -> None:
         atomic_write_bytes(self.root / MANIFEST, (json.dumps(self.manifest, indent=2) + "\n").encode())
+        write_card(self.root, self.manifest)  # README.md, the dataset card
 
     def glob(self, table: str) -> str:
         """The glob DuckDB or pyarrow reads a table's parts with."""
         return str(self.root / table / PART_GLOB)
+
+    def sql_glob(self, table: str) -> str:
+        """:meth:`glob` as a DuckDB string literal (quotes in the path escaped)."""
+        return sql_string(self.glob(table))
+
+
+def sql_string(text: str | Path) -> str:
+    """A DuckDB string literal of ``text``: a path holding a quote cannot end it early."""
+    return "'" + str(text).replace("'", "''") + "'"

@@ -13,7 +13,7 @@ import duckdb
 import pyarrow as pa
 
 from llm4marl.datasets.format import SCHEMAS, TABLES
-from llm4marl.datasets.store import Dataset
+from llm4marl.datasets.store import Dataset, sql_string
 from llm4marl.errors import UserError
 
 DEBATE_VIEW = """
@@ -34,7 +34,7 @@ def connect(dataset: Dataset) -> duckdb.DuckDBPyConnection:
     for table in TABLES:
         paths = dataset.part_paths(table)
         if paths:
-            files = ", ".join(f"'{p}'" for p in paths)
+            files = ", ".join(sql_string(p) for p in paths)
             con.execute(f"create view {table} as select * from read_parquet([{files}])")
         else:
             con.register(f"_empty_{table}", pa.Table.from_pylist([], schema=SCHEMAS[table]))

@@ -24,13 +24,13 @@ import torch
 from llm4marl.datasets.store import atomic_write_bytes
 from llm4marl.distill.metrics import wilson_interval
 from llm4marl.distill.networks import Actor, Encoder
+from llm4marl.distill.runs import EVAL_FILE, checkpoint_path, load_checkpoint, read_config
 from llm4marl.envs import make, resolve
 from llm4marl.envs.adapter import GridParallelEnv
 from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
 
 EVAL_SEED = 20_000
-EVAL_FILE = "eval.json"
 
 #: (env, its tracker or None, the last observations) -> {agent name: action} for the live agents
 Policy = Callable[[GridParallelEnv, SituationTracker | None, dict], dict[str, int]]
@@ -108,15 +108,9 @@ def _result(label: str, env: str, mode: str, episodes: int, seed: int, played: t
 
 def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], Actor, Encoder]:
     """A training run's config, actor and encoder (``checkpoint``: latest or best)."""
-    from llm4marl.distill.train import BEST, CONFIG, LATEST
-
-    path = run / (LATEST if checkpoint == "latest" else BEST)
-    if checkpoint not in ("latest", "best"):
-        raise UserError(f"--checkpoint must be latest or best, not {checkpoint!r}.")
-    if not (run / CONFIG).is_file() or not path.is_file():
-        raise UserError(f"{run} is not a training run with a {path.name} (train one with `llm4marl train`).")
-    config = json.loads((run / CONFIG).read_text())
-    state = torch.load(path, weights_only=False)
+    path = checkpoint_path(run, checkpoint)
+    config = read_config(run, path.name)
+    state = load_checkpoint(path)
     encoder = Encoder(make(config["env"], **config.get("env_kwargs", {})))
     actor = Actor(encoder.actor_dim, config["hidden"])
     actor.load_state_dict(state["actor"])
@@ -182,8 +176,8 @@ def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels"
                      seed: int = EVAL_SEED, teacher_id: str | None = None,
                      modes: tuple[str, ...] = ("greedy", "sampled"), **env_kwargs: Any) -> list[EvalResult]:
     """The teacher alone: every agent acts with pi_T (``kind`` as in ``train --teacher``)."""
-    from llm4marl.distill.teacher import TeacherPolicy, parse_teacher
-    from llm4marl.distill.train import TrainConfig, _load_labels
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, parse_teacher
 
     _check(episodes)
     source, _ = parse_teacher(kind)
@@ -191,8 +185,9 @@ def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels"
     table = None
     if source == "labels":
         if data is None:
-            raise UserError("--teacher labels needs the labelled dataset: --teacher-data DATA.")
-        table = _load_labels(TrainConfig(env=env_id, out=Path("."), labels=data, teacher_id=teacher_id), env_id)
+            raise UserError("--teacher labels needs the labelled dataset: --teacher DATA.")
+        env_kwargs = env_of_dataset(Dataset.open(data), env_id, env_kwargs)
+        table = load_labels(data, env_id, env_kwargs, teacher_id)
     teacher = TeacherPolicy(kind, table)
     label = "teacher alone" if source == "labels" else f"teacher alone ({kind})"
     results = []

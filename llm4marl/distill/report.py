@@ -58,8 +58,8 @@ class Run:
 
 
 def load_run(path: Path) -> Run:
-    from llm4marl.distill.evaluate import EVAL_FILE, run_label
-    from llm4marl.distill.train import CONFIG, METRICS
+    from llm4marl.distill.evaluate import run_label
+    from llm4marl.distill.runs import CONFIG, EVAL_FILE, METRICS
 
     path = Path(path)
     evals = json.loads((path / EVAL_FILE).read_text())["results"] if (path / EVAL_FILE).is_file() else []

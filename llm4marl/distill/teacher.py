@@ -13,17 +13,24 @@ its action). Sources:
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from llm4marl.datasets.store import Dataset
+from llm4marl.envs import resolve
 from llm4marl.errors import UserError
-from llm4marl.pipeline.options import parse
+from llm4marl.pipeline.options import VOCABULARY, parse
 from llm4marl.pipeline.situation import SituationTracker
 from llm4marl.pipeline.skills import option_codes
 
 N_ACTIONS = 7
 CONTROLS = ("uniform", "oracle")
+#: (context_id, agent) -> (options, probabilities): one teacher's labels
+LabelTable = dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]
 
 
 def parse_teacher(kind: str) -> tuple[str, float]:
@@ -89,3 +96,47 @@ class TeacherPolicy:
         if coded is not None or self.source != "labels":  # a missing label may be refreshed later
             self._coded[key] = coded
         return coded
+
+
+_MISSING = object()
+
+
+def _describe(env_id: str, kwargs: dict[str, Any], keys: set[str]) -> str:
+    shown = ", ".join(f"{k}={json.dumps(kwargs.get(k))}" for k in sorted(keys))
+    return f"{env_id} ({shown})" if shown else env_id
+
+
+def env_of_dataset(dataset: Dataset, env: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The env kwargs to train or evaluate with against ``dataset``'s labels: the dataset's own when
+    ``env_kwargs`` is empty, else ``env_kwargs`` checked against them. The env and its kwargs are
+    part of what a label means, so another id or other kwargs are refused, naming both."""
+    spec = resolve(env)
+    have = dataset.manifest["env"]
+    theirs = dict(have.get("kwargs", {}))
+    if have["id"] == spec.id and not env_kwargs:
+        env_kwargs = {k: v for k, v in theirs.items() if spec.defaults.get(k, _MISSING) != v}
+    ours = spec.kwargs(**env_kwargs)
+    if have["id"] != spec.id or ours != theirs:
+        differ = set() if have["id"] != spec.id else {
+            k for k in set(ours) | set(theirs) if ours.get(k, _MISSING) != theirs.get(k, _MISSING)}
+        raise UserError(
+            f"the labels in {dataset.root} were made on {_describe(have['id'], theirs, differ)}, this run is on "
+            f"{_describe(spec.id, ours, differ)}: a label means what it says only in its own env; use the same "
+            f"--env and --env-arg (or none: the dataset's are the default), or label a dataset of this env.")
+    return env_kwargs
+
+
+def load_labels(data: Path, env: str, env_kwargs: dict[str, Any], teacher_id: str | None = None,
+                aggregate: str | None = None) -> LabelTable:
+    """One teacher's distributions from a labelled dataset, after checking they were made on this
+    env with these kwargs (see :func:`env_of_dataset`)."""
+    from llm4marl.pipeline.label import teacher_distributions
+
+    dataset = Dataset.open(data)
+    env_of_dataset(dataset, env, env_kwargs)
+    if dataset.manifest["option_vocabulary"] != list(VOCABULARY):
+        raise UserError(f"the labels in {data} use another option vocabulary than this llm4marl.")
+    table = teacher_distributions(dataset, teacher_id, aggregate)
+    if not table:
+        raise UserError(f"{data} has no labels yet: run `llm4marl label {data}`.")
+    return table

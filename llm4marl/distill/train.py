@@ -16,6 +16,7 @@ CleanRL. Each iteration: collect ``rollout_steps`` steps of every env, then ``ep
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -28,7 +29,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from llm4marl.datasets.store import Dataset, atomic_write, atomic_write_bytes, atomic_write_parquet
+from llm4marl.datasets.store import Dataset, atomic_write_bytes, atomic_write_parquet
 from llm4marl.distill.losses import (
     RunningNorm,
     clipped_value_loss,
@@ -38,16 +39,13 @@ from llm4marl.distill.losses import (
     teacher_coef,
 )
 from llm4marl.distill.networks import N_ACTIONS, Actor, Critic, Encoder
-from llm4marl.distill.teacher import TeacherPolicy, parse_teacher
+from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
+from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, parse_teacher
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
-from llm4marl.pipeline.options import VOCABULARY
 from llm4marl.pipeline.situation import SituationTracker
 from llm4marl.pipeline.teacher import AGGREGATES
-
-CONFIG, METRICS, LATEST, BEST = "config.json", "metrics.parquet", "checkpoint-latest.pt", "checkpoint-best.pt"
-STATE = "envs-latest.json"
 
 
 @dataclass(frozen=True)
@@ -116,6 +114,9 @@ class TrainConfig:
         return cls(**d)
 
 
+log = logging.getLogger(__name__)
+
+
 class TrainingDiverged(UserError):
     pass
 
@@ -132,22 +133,12 @@ def _check(config: TrainConfig) -> None:
         raise UserError(f"unknown aggregate {config.aggregate!r}; choose {', '.join(AGGREGATES)}.")
 
 
-def _load_labels(config: TrainConfig, env_id: str) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
-    from llm4marl.pipeline.label import teacher_distributions
-
-    if config.labels is None:
-        return None
-    dataset = Dataset.open(config.labels)
-    have = dataset.manifest["env"]["id"]
-    if have != env_id:
-        raise UserError(f"the labels in {config.labels} were made for {have}, not {env_id}: label a dataset of "
-                        f"{env_id} (`llm4marl collect --env {env_id}` then `llm4marl label`).")
-    if dataset.manifest["option_vocabulary"] != list(VOCABULARY):
-        raise UserError(f"the labels in {config.labels} use another option vocabulary than this llm4marl.")
-    table = teacher_distributions(dataset, config.teacher_id, config.aggregate)
-    if not table:
-        raise UserError(f"{config.labels} has no labels yet: run `llm4marl label {config.labels}`.")
-    return table
+def with_dataset_env(config: TrainConfig) -> TrainConfig:
+    """``config`` with the env kwargs of its labelled dataset filled in (and checked)."""
+    if config.labels is None or config.teacher_kind != "labels":
+        return config
+    kwargs = env_of_dataset(Dataset.open(config.labels), config.env, config.env_kwargs)
+    return replace(config, env_kwargs=kwargs)
 
 
 class Trainer:
@@ -155,11 +146,13 @@ class Trainer:
 
     def __init__(self, config: TrainConfig) -> None:
         _check(config)
+        config = with_dataset_env(config)
         self.config = config
         spec = resolve(config.env)
         self.env_id = spec.id
         kind = config.teacher_kind
-        table = _load_labels(config, spec.id) if kind == "labels" else None
+        table = (load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
+                 if kind == "labels" and config.labels is not None else None)
         self.teacher = TeacherPolicy(kind, table) if kind is not None and config.teacher_coef > 0 else None
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
@@ -361,7 +354,7 @@ class Trainer:
             "value_norm": self.value_norm.state_dict(), "torch_rng": torch.get_rng_state(),
             "iteration": self.iteration_done, "env_steps": self.env_steps, "config": self.config.to_json(),
         }
-        atomic_write(path, lambda tmp: torch.save(state, tmp))
+        save_checkpoint(path, state)
 
     def save_envs(self, path: Path) -> None:
         """What resuming needs besides the networks: each env's episode so far (its reset seed and
@@ -371,7 +364,7 @@ class Trainer:
         atomic_write_bytes(path, json.dumps(blob).encode())
 
     def load(self, run: Path) -> None:
-        state = torch.load(run / LATEST, weights_only=False)
+        state = load_checkpoint(run / LATEST)
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.optim.load_state_dict(state["optim"])
@@ -409,14 +402,22 @@ class _Refresher:
         self.how = how or store.manifest["teachers"][self.teacher_id].get("aggregate", "last")
         self.pending: dict[str, tuple[int, list[str], list[tuple[str, ...]]]] = {}
         self._teacher = None  # the LLM, loaded at the first refresh
+        self.read: set[str] = set()  # label parts brought into the table (all again at the first refresh)
 
     def missed(self, tracker: SituationTracker) -> None:
         seen, texts, options = self.pending.get(tracker.context_id, (0, list(tracker.texts), list(tracker.options)))
         self.pending[tracker.context_id] = (seen + 1, texts, options)
 
     def refresh(self, table: dict) -> int:
-        from llm4marl.pipeline.label import label_contexts, remember_stored, teacher_from_manifest
-        from llm4marl.pipeline.teacher import aggregate
+        """Label the most missed situations, then bring into ``table`` every label part of the
+        teacher not read yet: this run's, and those other writers of the store added meanwhile."""
+        from llm4marl.pipeline.label import (
+            label_contexts,
+            read_distributions,
+            remember_stored,
+            teacher_from_manifest,
+            teacher_parts,
+        )
 
         if not self.pending or self.per_iteration <= 0:
             return 0
@@ -425,15 +426,11 @@ class _Refresher:
         if self._teacher is None:
             self._teacher = teacher_from_manifest(self.store, self.teacher_id)
             remember_stored(self.store, self._teacher)
-        results = label_contexts(self.store, self._teacher, [(cid, texts, opts) for cid, (_, texts, opts) in ranked])
-        for result in results:
-            per_agent: dict[int, list] = {}
-            for lab in result.labels:
-                per_agent.setdefault(lab.agent, []).append(lab)
-            for agent, labs in per_agent.items():
-                labs.sort(key=lambda lab: lab.round)
-                table[(result.context_id, agent)] = (labs[0].options, aggregate([lab.probs for lab in labs], self.how))
-        return len(results)
+        run = label_contexts(self.store, self._teacher, [(cid, texts, opts) for cid, (_, texts, opts) in ranked])
+        new = [p for p in teacher_parts(self.store, self.teacher_id) if p.name not in self.read]
+        self.read.update(p.name for p in new)
+        table.update(read_distributions(new, self.how))
+        return len(run.results)
 
 
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",
@@ -468,23 +465,32 @@ def train(config: TrainConfig, resume: bool = False,
         config = replace(saved, total_steps=max(saved.total_steps, config.total_steps), out=out)
     elif (out / LATEST).exists():
         raise UserError(f"{out} already holds a training run: resume it with --resume {out}, or use another --out.")
+    trainer = Trainer(config)  # checks everything before anything is written
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create {out} ({e.strerror}).") from None
-    trainer = Trainer(config)
     rows: list[dict[str, float]] = []
     if resume:
         trainer.load(out)
         rows = pq.read_table(out / METRICS).to_pylist() if (out / METRICS).exists() else []
         rows = rows[: trainer.iteration_done]
+    config = trainer.config  # with the labelled dataset's env kwargs
     atomic_write_bytes(out / CONFIG, (json.dumps(config.to_json(), indent=2) + "\n").encode())
     per_iteration = config.num_envs * config.rollout_steps
     total_iterations = math.ceil(config.total_steps / per_iteration)
     best = max((r.get("eval_success_rate", -1.0) for r in rows), default=-1.0)
     best = -1.0 if math.isnan(best) else best
+    unlabelled_streak = 0
     while trainer.iteration_done < total_iterations:
         row = trainer.iteration()
+        unlabelled_streak = unlabelled_streak + 1 if row["label_hit_rate"] == 0 else 0
+        if unlabelled_streak == 1:
+            log.warning(
+                "iteration %d: no agent-step had a label (label hit rate 0), so the KL term did nothing: the labels "
+                "in %s cover none of the situations met here%s.", trainer.iteration_done, config.labels,
+                "; missed ones are labelled between iterations" if trainer._refresher is not None else
+                " (check that they are of this env, or train with --refresh)")
         if trainer.iteration_done % config.eval_every == 0 or trainer.iteration_done == total_iterations:
             row.update(trainer.evaluate(config.eval_episodes))
         rows.append(row)

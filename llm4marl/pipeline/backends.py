@@ -30,6 +30,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from llm4marl.datasets.store import file_sha256
 from llm4marl.errors import UserError
 
 GGUF_MAGIC = b"GGUF"
@@ -84,14 +85,6 @@ def embedded_sha256() -> str | None:
 
         return str(embedded.EXPECTED_SHA256)
     return None
-
-
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def check_gguf(path: Path) -> None:

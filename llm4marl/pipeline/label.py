@@ -11,10 +11,11 @@ machines fill disjoint parts of one dataset.
 
 from __future__ import annotations
 
+import functools
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from llm4marl.datasets import claims
 from llm4marl.datasets.format import LABEL_PART, LABEL_PART_RE, LABEL_SCHEMA, LABELS, TRANSCRIPT_SCHEMA, TRANSCRIPTS
 from llm4marl.datasets.store import Dataset, now_iso
 from llm4marl.envs import resolve
@@ -80,6 +82,7 @@ class LabelResult:
     reused: int              # (agent, round) answers reused from an identical prompt (score mode)
     seconds: float
     manifest: dict[str, Any]
+    elsewhere: dict[str, int] = field(default_factory=dict)  # another live writer -> contexts left to it
 
 
 def _check(config: LabelConfig) -> None:
@@ -112,7 +115,7 @@ def distinct_contexts(dataset: Dataset) -> dict[str, tuple[list[str], list[tuple
     try:
         rows = duckdb.sql(f"""
             select context_id, agent, any_value(text), any_value(options), count(*) as n
-            from read_parquet('{dataset.glob("observations")}')
+            from read_parquet({dataset.sql_glob("observations")})
             group by context_id, agent order by context_id, agent""").fetchall()
     except duckdb.Error as e:
         raise UserError(f"cannot read the observation parts of {dataset.root}: {e}") from None
@@ -130,23 +133,35 @@ def in_shard(context_id: str, shard: tuple[int, int]) -> bool:
     return int(context_id, 16) % shard[1] == shard[0]
 
 
+@functools.lru_cache(maxsize=65536)
+def _part_contexts(path: str, _mtime_ns: int, _size: int) -> frozenset[str]:
+    return frozenset(pq.read_table(path, columns=["context_id"]).column(0).to_pylist())
+
+
 def labelled_contexts(dataset: Dataset, teacher_id: str) -> set[str]:
+    """The contexts ``teacher_id``'s label parts hold (each part is read once per process: parts
+    never change once written)."""
     done: set[str] = set()
     for path in dataset.part_paths(LABELS):
         m = LABEL_PART_RE.match(path.name)
         if m and m["teacher"] == teacher_id:
-            done.update(pq.read_table(path, columns=["context_id"]).column(0).to_pylist())
+            st = path.stat()
+            done.update(_part_contexts(str(path), st.st_mtime_ns, st.st_size))
     return done
 
 
 def _remove_orphan_transcripts(dataset: Dataset, teacher_id: str) -> int:
-    labels = {p.name for p in dataset.part_paths(LABELS)}
+    """Transcript parts whose labels part never landed (a kill between the two writes). Under the
+    store's lock, since both parts of a batch are written under it: an orphan seen then is a dead
+    writer's."""
     removed = 0
-    for path in dataset.part_paths(TRANSCRIPTS):
-        m = LABEL_PART_RE.match(path.name)
-        if m and m["teacher"] == teacher_id and path.name not in labels:
-            dataset.remove_part(TRANSCRIPTS, path.name)
-            removed += 1
+    with dataset.locked():
+        labels = {p.name for p in dataset.part_paths(LABELS)}
+        for path in dataset.part_paths(TRANSCRIPTS):
+            m = LABEL_PART_RE.match(path.name)
+            if m and m["teacher"] == teacher_id and path.name not in labels:
+                dataset.remove_part(TRANSCRIPTS, path.name)
+                removed += 1
     return removed
 
 
@@ -222,7 +237,6 @@ def label(
     tid = spec.teacher_id
 
     contexts = {cid: v for cid, v in distinct_contexts(dataset).items() if in_shard(cid, config.shard)}
-    _remove_orphan_transcripts(dataset, tid)
     done = labelled_contexts(dataset, tid) & set(contexts)
     todo = [cid for cid in contexts if cid not in done]  # the most visited first
     if config.limit is not None:
@@ -235,18 +249,21 @@ def label(
             "base_url": config.base_url, "model_name": config.model_name, "n_ctx": config.n_ctx})
         entry["aggregate"] = config.aggregate
     calls = labelled = invalid = reused = 0
+    elsewhere: dict[str, str] = {}
     if todo:
         if backend is None:
             backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
         teacher = Teacher(backend, template, spec, task)
         remember_stored(dataset, teacher)
         _check_prompt_lengths(teacher, contexts, todo, spec)
-        results = label_contexts(dataset, teacher, [(cid, *contexts[cid]) for cid in todo],
-                                 config.batch_contexts, on_progress)
+        run = label_contexts(dataset, teacher, [(cid, *contexts[cid]) for cid in todo],
+                             config.batch_contexts, on_progress)
+        results, elsewhere = run.results, run.elsewhere
         labelled, invalid = len(results), sum(not r.valid for r in results)
         calls, reused = sum(len(r.calls) for r in results), sum(r.reused for r in results)
     return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls, reused,
-                       time.perf_counter() - started, dataset.manifest)
+                       time.perf_counter() - started, dataset.manifest,
+                       {owner: sum(o == owner for o in elsewhere.values()) for owner in set(elsewhere.values())})
 
 
 def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
@@ -273,39 +290,83 @@ def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
     return n
 
 
+@dataclass
+class Labelled:
+    """What :func:`label_contexts` did."""
+
+    results: list[ContextLabel]                              # labelled and stored by this process
+    elsewhere: dict[str, str] = field(default_factory=dict)  # context -> the live process that claimed it
+    already: int = 0                                         # found labelled meanwhile (by another writer)
+
+
 def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, list[str], list[tuple[str, ...]]]],
                    batch_contexts: int = 8, on_progress: Callable[[int, int, int], None] | None = None,
-                   ) -> list[ContextLabel]:
-    """Label ``items`` ((context_id, texts, options)) and write them in atomic batches."""
+                   ) -> Labelled:
+    """Label ``items`` ((context_id, texts, options)) and write them in atomic batches.
+
+    Safe with any number of writers of the same teacher on one store: each batch is claimed under
+    the store's lock first (contexts another live writer holds are left to it, see
+    :mod:`llm4marl.datasets.claims`), and its parts are written under the lock after a last check,
+    so no (context, agent, round) of a teacher is ever stored twice."""
     spec, tid = teacher.spec, teacher.spec.teacher_id
     texts = {cid: t for cid, t, _ in items}
-    batch: list[ContextLabel] = []
-    results: list[ContextLabel] = []
-    calls = 0
+    out = Labelled([])
+    calls = considered = 0
+    queue = list(items)
+    _remove_orphan_transcripts(dataset, tid)
+    while queue:
+        with dataset.locked():
+            done = labelled_contexts(dataset, tid)
+            others = claims.held_by_others(dataset, tid)
+            batch_items, rest = [], []
+            for item in queue:
+                if item[0] in done:
+                    out.already += 1
+                elif item[0] in others:
+                    out.elsewhere[item[0]] = others[item[0]]
+                elif len(batch_items) < batch_contexts:
+                    batch_items.append(item)
+                else:
+                    rest.append(item)
+            considered += len(queue) - len(batch_items) - len(rest)
+            queue = rest
+            if not batch_items:
+                break
+            claim = claims.take(dataset, tid, [cid for cid, _, _ in batch_items])
+        try:
+            batch = []
+            for cid, ctx_texts, ctx_options in batch_items:
+                batch.append(teacher.label(cid, ctx_texts, ctx_options))
+                calls += len(batch[-1].calls)
+                considered += 1
+                claim.touch()
+                if on_progress is not None:
+                    on_progress(considered, len(items), calls)
+            with dataset.locked():
+                done = labelled_contexts(dataset, tid)
+                keep = [r for r in batch if r.context_id not in done]
+                out.already += len(batch) - len(keep)
+                if keep:
+                    _write_batch(dataset, keep, texts, spec)
+                    out.results.extend(keep)
+        finally:
+            with dataset.locked():
+                claims.release(claim)
+    if on_progress is not None:
+        on_progress(len(items), len(items), calls)
+    return out
 
-    def flush() -> None:
-        nonlocal batch
-        if not batch:
-            return
-        label_table, call_table = _tables(batch, texts, spec)
-        name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
-        dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
-        dataset.write_part(LABELS, name, label_table, {
-            "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
-            "invalid_contexts": sum(not c.valid for c in batch)})
-        batch = []
 
-    for count, (cid, ctx_texts, ctx_options) in enumerate(items, start=1):
-        result = teacher.label(cid, ctx_texts, ctx_options)
-        batch.append(result)
-        results.append(result)
-        calls += len(result.calls)
-        if len(batch) >= batch_contexts:
-            flush()
-        if on_progress is not None:
-            on_progress(count, len(items), calls)
-    flush()
-    return results
+def _write_batch(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec) -> None:
+    """Transcripts, then labels under the same part name (a context counts as labelled once its
+    labels part exists)."""
+    tid = spec.teacher_id
+    label_table, call_table = _tables(batch, texts, spec)
+    name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
+    dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
+    dataset.write_part(LABELS, name, label_table, {
+        "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
+        "invalid_contexts": sum(not c.valid for c in batch)})
 
 
 def teacher_from_manifest(dataset: Dataset, teacher_id: str) -> Teacher:
@@ -370,11 +431,18 @@ def teacher_distributions(dataset: Dataset, teacher_id: str | None = None,
     dataset ``teacher_id`` may be omitted."""
     teacher_id = resolve_teacher_id(dataset, teacher_id)
     how = how or dataset.manifest["teachers"][teacher_id].get("aggregate", "last")
+    return read_distributions(teacher_parts(dataset, teacher_id), how)
+
+
+def teacher_parts(dataset: Dataset, teacher_id: str) -> list[Path]:
+    """The label parts of one teacher."""
+    return [p for p in dataset.part_paths(LABELS) if (m := LABEL_PART_RE.match(p.name)) and m["teacher"] == teacher_id]
+
+
+def read_distributions(paths: list[Path], how: str) -> dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]:
+    """(context_id, agent) -> (options, probabilities aggregated over rounds) from label parts."""
     rounds: dict[tuple[str, int], dict[int, tuple[tuple[str, ...], list[float]]]] = {}
-    for path in dataset.part_paths(LABELS):
-        m = LABEL_PART_RE.match(path.name)
-        if not (m and m["teacher"] == teacher_id):
-            continue
+    for path in paths:
         table = pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs"]).to_pylist()
         for row in table:
             rounds.setdefault((row["context_id"], row["agent"]), {})[row["round"]] = (

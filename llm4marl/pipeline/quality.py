@@ -35,7 +35,7 @@ class Agreement:
 
 def oracle_targets(dataset: Dataset) -> dict[Key, Target]:
     rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
-                          from read_parquet('{dataset.glob("observations")}') group by all""").fetchall()
+                          from read_parquet({dataset.sql_glob("observations")}) group by all""").fetchall()
     counts: dict[Key, Counter[str]] = {}
     for cid, agent, option, n in rows:
         counts.setdefault((cid, agent), Counter())[option] += n
@@ -86,7 +86,7 @@ def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]],
     own ``oracle_option``), over the rows the teacher has a distribution for: how often the teacher's
     favourite is what the chooser did in the situations the data holds."""
     rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
-                          from read_parquet('{dataset.glob("observations")}') group by all""").fetchall()
+                          from read_parquet({dataset.sql_glob("observations")}) group by all""").fetchall()
     top1 = p_sum = 0.0
     n = 0
     for cid, agent, target, count in rows:
