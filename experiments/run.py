@@ -161,7 +161,7 @@ def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from llm4marl.datasets.store import atomic_write
+    from llm4marl.datasets.files import atomic_write
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     trained = [g for g in groups if "normalised_aulc" in g]  # not the teachers evaluated alone

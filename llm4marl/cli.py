@@ -320,6 +320,11 @@ def train(
     anneal_steps: Annotated[int | None, typer.Option(help="Env steps over which lambda decays to 0.")] = None,
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
+    actor: Annotated[str | None, typer.Option(
+        help="What the actor sees: view (local view, MLP) | map (its remembered map, CNN).")] = None,
+    schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive.")] = None,
+    distill_epochs: Annotated[int | None, typer.Option(
+        help="Extra actor-only passes of the KL term over each batch's labelled steps.")] = None,
     seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
@@ -348,6 +353,7 @@ def train(
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
+             "actor": actor, "schedule": schedule, "distill_epochs": distill_epochs,
              "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:
@@ -610,7 +616,8 @@ def datasets_card(
     license: Annotated[str | None, typer.Option(help="Set the license id (mit, cc-by-4.0, other, ...).")] = None,
 ) -> None:
     """(Re)write a dataset's card, README.md, from its manifest; --license sets its license first."""
-    from llm4marl.datasets.card import CARD, rewrite_card
+    from llm4marl.datasets.card import CARD
+    from llm4marl.datasets.share import rewrite_card
 
     manifest = rewrite_card(data, license)
     console.print(f"wrote {data / CARD} (license {manifest.get('license', 'unknown')})", highlight=False)

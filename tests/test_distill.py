@@ -15,8 +15,8 @@ from llm4marl.distill.losses import (
     gae,
     kl_to_teacher,
     ppo_policy_loss,
-    teacher_coef,
 )
+from llm4marl.distill.schedules import linear as teacher_coef
 from llm4marl.distill.teacher import TeacherPolicy, parse_teacher
 from llm4marl.distill.train import METRICS, TrainConfig, train
 from llm4marl.envs import make
@@ -148,7 +148,8 @@ def test_tiny_training_run_from_real_labels(store, tmp_path: Path):
 
 def _metrics(path: Path) -> list[dict]:
     rows = pq.read_table(path / METRICS).to_pylist()
-    return [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items() if k != "sps"}
+    timing = ("sps", "seconds")
+    return [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items() if k not in timing}
             for r in rows]
 
 

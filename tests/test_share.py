@@ -124,7 +124,8 @@ def test_card_of_a_collected_dataset_declares_only_tables_with_parts(tiny: Path,
     assert meta["configs"] == [{"config_name": "observations", "data_files": "observations/part-*.parquet",
                                 "default": True}]
     text = (data / CARD).read_text()
-    assert "llm4marl collect --env RedBlueDoors-6x6-v1 --episodes 2 --policy oracle --seed 3 --out DATA" in text
+    assert ("llm4marl collect --env RedBlueDoors-6x6-v1 --episodes 2 --policy oracle --seed 3 --option-steps 20 "
+            "--primitive-prob 0.3 --out DATA") in text
     assert "Tables with no part yet (labels, transcripts) are not declared as configs" in text
     assert "edits here are overwritten" in text
     assert text == render_card(manifest(data))  # a pure function of the manifest: no path, no clock

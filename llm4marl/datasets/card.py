@@ -13,10 +13,10 @@ import contextlib
 import json
 import re
 import shlex
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+from llm4marl.datasets.files import atomic_write_bytes
 from llm4marl.datasets.format import LABELS, OBSERVATIONS, PART_GLOB, SCHEMA_VERSION, SCHEMAS, TABLES, TRANSCRIPTS
 from llm4marl.errors import UserError
 
@@ -35,26 +35,9 @@ _WHAT = {
 
 def write_card(root: Path, manifest: dict[str, Any]) -> None:
     """(Re)write ``root/README.md`` atomically; a filesystem that refuses it never fails the save."""
-    from llm4marl.datasets.store import atomic_write_bytes  # store calls this from Dataset.save
 
     with contextlib.suppress(OSError):
         atomic_write_bytes(root / CARD, render_card(manifest).encode())
-
-
-def rewrite_card(root: str | Path, license: str | None = None) -> dict[str, Any]:
-    """Rewrite the card of the dataset at ``root`` (setting its license first); returns the manifest."""
-    from llm4marl.datasets.store import Dataset
-
-    if license is not None:
-        check_license(license)
-    dataset = Dataset.open(root)
-    with dataset.locked() as manifest:  # saving the manifest writes the card
-        if license is not None:
-            manifest["license"] = license
-    path = Path(root) / CARD
-    if path.is_symlink() or not path.is_file() or path.read_bytes() != render_card(dataset.manifest).encode():
-        raise UserError(f"cannot write {path}: make the dataset directory writable (or remove a link named so).")
-    return dataset.manifest
 
 
 def check_license(license: str) -> str:
@@ -74,10 +57,6 @@ def _arg(value: Any) -> str:
     return json.dumps(value)
 
 
-def _defaults(cls: type) -> dict[str, Any]:
-    return {f.name: f.default for f in fields(cls)}
-
-
 def _env_overrides(env: dict[str, Any]) -> dict[str, Any]:
     """The env kwargs that differ from the registered env's defaults (all of them if it is unknown)."""
     kwargs = env.get("kwargs") or {}
@@ -92,24 +71,19 @@ def _env_overrides(env: dict[str, Any]) -> dict[str, Any]:
 
 def collect_command(env: dict[str, Any], run: dict[str, Any]) -> str:
     """The ``llm4marl collect`` command that makes (or resumes) a run, from its manifest entry."""
-    from llm4marl.pipeline.collect import CollectConfig
-
-    config, defaults = run.get("config") or {}, _defaults(CollectConfig)
+    config = run.get("config") or {}
     args = ["llm4marl", "collect", "--env", env.get("id", "?"), "--episodes", str(run.get("episodes", "?")),
             "--policy", str(config.get("policy", "?")), "--seed", str(config.get("seed", "?"))]
     for key, value in _env_overrides(env).items():
         args += ["--env-arg", f"{key}={_arg(value)}"]
-    for key in ("option_steps", "primitive_prob"):
-        if key in config and config[key] != defaults[key]:
+    for key in ("option_steps", "primitive_prob"):  # every recorded setting: exact whatever the defaults become
+        if key in config:
             args += [f"--{key.replace('_', '-')}", str(config[key])]
     return shlex.join([*args, "--out", "DATA"])
 
 
 def label_command(teacher: dict[str, Any]) -> str:
     """The ``llm4marl label`` command of a teacher (same teacher_id: it adds to the same labels)."""
-    from llm4marl.pipeline.label import LabelConfig
-
-    defaults = _defaults(LabelConfig)
     args = ["llm4marl", "label", "DATA"]
     if teacher.get("backend", "llama") == "openai":
         args += ["--backend", "openai", "--base-url", str(teacher.get("base_url"))]
@@ -121,7 +95,7 @@ def label_command(teacher: dict[str, Any]) -> str:
     args += ["--prompt", source.removeprefix("builtin:") if source.startswith("builtin:") else Path(source).name]
     mode = teacher.get("mode", "score")
     args += ["--mode", mode, "--rounds", str(teacher.get("rounds", "?")),
-             "--aggregate", str(teacher.get("aggregate", defaults["aggregate"]))]
+             "--aggregate", str(teacher.get("aggregate", "last"))]
     if mode == "score":
         if not teacher.get("length_norm", True):
             args.append("--no-length-norm")
@@ -131,7 +105,7 @@ def label_command(teacher: dict[str, Any]) -> str:
         args += [flag for key in ("samples", "temperature", "max_retries") if key in teacher
                  for flag in (f"--{key.replace('_', '-')}", str(teacher[key]))]
     args += ["--seed", str(teacher.get("seed", 0))]
-    if teacher.get("n_ctx", defaults["n_ctx"]) != defaults["n_ctx"]:
+    if "n_ctx" in teacher:
         args += ["--n-ctx", str(teacher["n_ctx"])]
     return shlex.join(args)
 

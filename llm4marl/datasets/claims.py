@@ -20,7 +20,8 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from llm4marl.datasets.store import Dataset, _alive, atomic_write_bytes
+from llm4marl.datasets.files import atomic_write_bytes, pid_alive
+from llm4marl.datasets.store import Dataset
 
 CLAIMS = ".claims"
 CLAIM_TTL_S = 600.0
@@ -43,7 +44,7 @@ def _owner() -> tuple[str, int]:
 
 
 def _stale(host: str, pid: int, age_s: float, ttl_s: float) -> bool:
-    if host == socket.gethostname() and not _alive(pid):
+    if host == socket.gethostname() and not pid_alive(pid):
         return True
     return age_s > ttl_s
 

@@ -35,6 +35,7 @@ from llm4marl.datasets.format import (
     TMP_SUFFIX,
     TRANSCRIPTS,
 )
+from llm4marl.datasets.store import Dataset
 from llm4marl.errors import UserError
 
 #: What makes a row unique in each table.
@@ -297,3 +298,17 @@ def info(root: str | Path) -> Info:
     return Info(root, manifest.get("env") or {}, manifest.get("license", card.DEFAULT_LICENSE),
                 manifest["schema_version"], f"{manifest.get('created_by', '?')} at {manifest.get('created_at', '?')}",
                 card.runs(manifest), card.teachers(manifest), manifest.get("counts") or {}, parts, size)
+
+
+def rewrite_card(root: str | Path, license: str | None = None) -> dict[str, Any]:
+    """Rewrite the card of the dataset at ``root`` (setting its license first); returns the manifest."""
+    if license is not None:
+        card.check_license(license)
+    dataset = Dataset.open(root)
+    with dataset.locked() as manifest:  # saving the manifest writes the card
+        if license is not None:
+            manifest["license"] = license
+    path = Path(root) / card.CARD
+    if path.is_symlink() or not path.is_file() or path.read_bytes() != card.render_card(dataset.manifest).encode():
+        raise UserError(f"cannot write {path}: make the dataset directory writable (or remove a link named so).")
+    return dataset.manifest

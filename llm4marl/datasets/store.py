@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import socket
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ import pyarrow.parquet as pq
 
 from llm4marl import __version__
 from llm4marl.datasets.card import DEFAULT_LICENSE, write_card
+from llm4marl.datasets.files import STATS_KEY, atomic_write_bytes, atomic_write_parquet, file_sha256, pid_alive
 from llm4marl.datasets.format import (
     LABELS,
     MANIFEST,
@@ -46,98 +46,14 @@ def now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a directory be opened
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _tmp_prefix(path: Path) -> str:
-    # the owner's host and pid are in the name: only a dead writer's leftovers are ever removed
-    return f".{path.name}.{socket.gethostname()}.{os.getpid()}."
-
-
 def _remove_orphan_tmp(root: Path) -> None:
     host = socket.gethostname()
     for tmp in [*root.glob(f".*{TMP_SUFFIX}"), *(p for t in TABLES for p in (root / t).glob(f".*{TMP_SUFFIX}"))]:
         head, pid, _random, _suffix = [*tmp.name.rsplit(".", 3), "", "", ""][:4]
-        if not pid.isdigit() or not head.endswith(f".{host}") or _alive(int(pid)):
+        if not pid.isdigit() or not head.endswith(f".{host}") or pid_alive(int(pid)):
             continue
         with contextlib.suppress(OSError):
             tmp.unlink()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-_UMASK = _umask()
-
-
-def atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    """Create ``path`` so that readers see the old file or the new one, never a part of it:
-    ``write(tmp)`` fills a temporary file beside it, which is flushed to disk and renamed."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path), suffix=TMP_SUFFIX)
-    os.close(fd)
-    try:
-        os.chmod(tmp, 0o666 & ~_UMASK)  # as open() would make it: mkstemp's 0600 would hide shared datasets
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    _fsync_dir(path.parent)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
-
-
-STATS_KEY = b"llm4marl.stats"
-
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def atomic_write_parquet(path: Path, table: pa.Table, stats: dict[str, Any] | None = None) -> str:
-    """Write a Parquet part atomically; ``stats`` travel in its footer (the manifest can be rebuilt
-    from the parts alone). Returns the sha256 of the file written."""
-    if stats is not None:
-        meta = dict(table.schema.metadata or {})
-        meta[STATS_KEY] = json.dumps(stats).encode()
-        table = table.replace_schema_metadata(meta)
-    digest = ""
-
-    def write(tmp: str) -> None:
-        nonlocal digest
-        pq.write_table(table, tmp, compression="zstd")
-        digest = file_sha256(tmp)
-
-    atomic_write(path, write)
-    return digest
 
 
 def _ensure_directory(root: Path) -> None:

@@ -13,17 +13,16 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
-from llm4marl.datasets.store import atomic_write_bytes
+from llm4marl.datasets.files import atomic_write_bytes
+from llm4marl.distill.actors import ActorInput, build_actor
 from llm4marl.distill.metrics import wilson_interval
-from llm4marl.distill.networks import Actor, Encoder
+from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import EVAL_FILE, checkpoint_path, load_checkpoint, read_config
 from llm4marl.envs import make, resolve
 from llm4marl.envs.adapter import GridParallelEnv
@@ -31,10 +30,6 @@ from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
 
 EVAL_SEED = 20_000
-
-#: (env, its tracker or None, the last observations) -> {agent name: action} for the live agents
-Policy = Callable[[GridParallelEnv, SituationTracker | None, dict], dict[str, int]]
-
 
 @dataclass(frozen=True)
 class EvalResult:
@@ -56,49 +51,6 @@ class EvalResult:
         return d
 
 
-def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = False, oracle: bool = False,
-         **env_kwargs: Any) -> tuple[int, float, float]:
-    """Run ``episodes`` episodes on seeds ``seed + i``: (successes, mean return, mean length)."""
-    env = make(env_id, **env_kwargs)
-    successes, returns, lengths = 0, [], []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed + i)
-        follow = SituationTracker(env, oracle=oracle) if tracker else None
-        if follow is not None:
-            follow.reset(obs)
-        total, steps = 0.0, 0
-        while env.agents:
-            obs, rewards, *_ = env.step(policy(env, follow, obs))
-            total += float(np.mean(list(rewards.values())))
-            steps += 1
-            if follow is not None and env.agents:
-                follow.update(obs)
-        successes += bool(env.world.success)
-        returns.append(total)
-        lengths.append(steps)
-    env.close()
-    return successes, float(np.mean(returns)), float(np.mean(lengths))
-
-
-def actor_policy(actor: Actor, encoder: Encoder, greedy: bool, seed: int) -> Policy:
-    generator = torch.Generator().manual_seed(seed)
-
-    def act(env: GridParallelEnv, _: SituationTracker | None, obs: dict) -> dict[str, int]:
-        names = env.agents
-        agents = np.array([env.agent_index[n] for n in names])
-        x = encoder.actor(np.stack([obs[n]["image"] for n in names]), np.array([obs[n]["direction"] for n in names]),
-                          agents)
-        with torch.no_grad():
-            logits = actor(torch.from_numpy(x))
-        if greedy:
-            acts = logits.argmax(-1)
-        else:
-            acts = torch.multinomial(torch.softmax(logits, -1), 1, generator=generator).squeeze(1)
-        return dict(zip(names, acts.tolist(), strict=True))
-
-    return act
-
-
 def _result(label: str, env: str, mode: str, episodes: int, seed: int, played: tuple[int, float, float],
             extra: dict[str, float] | None = None) -> EvalResult:
     successes, ret, length = played
@@ -106,21 +58,21 @@ def _result(label: str, env: str, mode: str, episodes: int, seed: int, played: t
                       ret, length, seed, extra)
 
 
-def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], Actor, Encoder]:
-    """A training run's config, actor and encoder (``checkpoint``: latest or best)."""
+def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], ActorInput, torch.nn.Module]:
+    """A training run's config, actor input and actor network (``checkpoint``: latest or best)."""
     path = checkpoint_path(run, checkpoint)
     config = read_config(run, path.name)
     state = load_checkpoint(path)
-    encoder = Encoder(make(config["env"], **config.get("env_kwargs", {})))
-    actor = Actor(encoder.actor_dim, config["hidden"])
+    inp, actor = build_actor(config.get("actor", "view"), make(config["env"], **config.get("env_kwargs", {})),
+                             config["hidden"])
     actor.load_state_dict(state["actor"])
     actor.eval()
-    return config, actor, encoder
+    return config, inp, actor
 
 
 def run_label(config: dict[str, Any]) -> str:
     """A run's group in reports: its ``label`` if set, else the algorithm and teacher."""
-    from llm4marl.distill.train import TrainConfig
+    from llm4marl.distill.config import TrainConfig
 
     return TrainConfig.from_json(config).group
 
@@ -129,47 +81,15 @@ def evaluate_run(run: Path, episodes: int = 100, seed: int = EVAL_SEED, checkpoi
                  modes: tuple[str, ...] = ("greedy", "sampled"), save: bool = True) -> list[EvalResult]:
     """Evaluate a training run's policy, greedy and sampled; saved to ``RUN/eval.json``."""
     _check(episodes)
-    config, actor, encoder = load_actor(run, checkpoint)
+    config, inp, actor = load_actor(run, checkpoint)
     kwargs = config.get("env_kwargs", {})
     label = run_label(config)
     results = [_result(label, config["env"], mode, episodes, seed,
-                       play(config["env"], actor_policy(actor, encoder, mode == "greedy", seed), episodes, seed,
-                            **kwargs)) for mode in modes]
+                       play(config["env"], ActorPolicy(actor, inp, mode == "greedy", seed), episodes, seed,
+                            tracker=inp.needs_memory, **kwargs)) for mode in modes]
     if save:
         save_results(run / EVAL_FILE, results, {"run": str(run), "checkpoint": checkpoint})
     return results
-
-
-def teacher_policy(teacher: Any, greedy: bool, seed: int, unlabelled: list[int]) -> Policy:
-    """Act with pi_T: sample each agent's action from it (or, greedy, run its most likely option's
-    skill). Where the teacher has no distribution (a situation its store never labelled), the agent
-    falls back to uniform over its admissible options; ``unlabelled`` counts [such steps, all steps]."""
-    from llm4marl.distill.teacher import N_ACTIONS
-
-    rng = np.random.default_rng(seed)
-
-    def act(env: GridParallelEnv, tracker: SituationTracker | None, obs: dict) -> dict[str, int]:
-        assert tracker is not None
-        out = {}
-        for name in env.agents:
-            a = env.agent_index[name]
-            found = teacher.option_probs(tracker, a)
-            unlabelled[1] += 1
-            if found is None:
-                unlabelled[0] += 1
-                options = tracker.options[a]
-                found = (options, [1.0 / len(options)] * len(options))
-            options, probs = found
-            if greedy:
-                out[name] = tracker.skill_action(a, options[int(np.argmax(probs))])
-                continue
-            dist = np.zeros(N_ACTIONS)
-            for action, p in zip(tracker.skill_actions(a, list(options)), probs, strict=True):
-                dist[action] += p
-            out[name] = int(rng.choice(N_ACTIONS, p=dist / dist.sum()))
-        return out
-
-    return act
 
 
 def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels", episodes: int = 100,

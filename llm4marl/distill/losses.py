@@ -71,13 +71,6 @@ def kl_to_teacher(teacher_probs: torch.Tensor, student_logp: torch.Tensor, mask:
     return (per_step * mask).sum() / n.clamp_min(1.0)
 
 
-def teacher_coef(step: int, coef0: float, anneal_steps: int) -> float:
-    """lambda_t: linear from ``coef0`` at step 0 to 0 at ``anneal_steps`` (and 0 after)."""
-    if anneal_steps <= 0:
-        return 0.0
-    return coef0 * max(0.0, 1.0 - step / anneal_steps)
-
-
 class RunningNorm:
     """Running mean and variance of value targets (MAPPO's value normalisation)."""
 

@@ -1,8 +1,8 @@
-"""Actor and centralised critic, and how observations and states become their inputs.
+"""The centralised critic and its input, and the pieces every network shares.
 
-Cells are one-hot encoded (type, colour, state); the actor sees one agent's view, its direction and
-its agent id; the critic sees the env's global ``state()`` and the agent id. Defaults follow the
-MAPPO reference implementation (marlbenchmark/on-policy): hidden 64, LayerNorm, orthogonal init,
+Cells are one-hot encoded (type, colour, state); the critic sees the env's global ``state()`` and
+the agent id (the actors are in :mod:`llm4marl.distill.actors`). Defaults follow the MAPPO
+reference implementation (marlbenchmark/on-policy): hidden 64, LayerNorm, orthogonal init,
 policy-head gain 0.01.
 """
 
@@ -28,25 +28,16 @@ def encode_cells(cells: np.ndarray) -> np.ndarray:
     return np.concatenate([_EYE[N_TYPES][t], _EYE[N_COLOURS][c], _EYE[N_STATES][s]], axis=-1)
 
 
-class Encoder:
-    """Turns one env's observations and state into actor and critic inputs."""
+class CriticInput:
+    """Turns one env's global state into the critic's input."""
 
     def __init__(self, env: GridParallelEnv) -> None:
         world = env.world
         self.n_agents = world.num_agents
-        self.view = env.view_size
         self.width, self.height = world.width, world.height
-        self.actor_dim = self.view * self.view * CELL + 4 + self.n_agents
-        self.critic_dim = self.width * self.height * CELL + self.n_agents * (4 + 3 + N_TYPES + N_COLOURS) \
-            + self.n_agents
+        self.dim = self.width * self.height * CELL + self.n_agents * (4 + 3 + N_TYPES + N_COLOURS) + self.n_agents
 
-    def actor(self, images: np.ndarray, directions: np.ndarray, agents: np.ndarray) -> np.ndarray:
-        """images [B, v, v, 3], directions [B], agents [B] -> [B, actor_dim]."""
-        b = len(images)
-        return np.concatenate([encode_cells(images).reshape(b, -1), _EYE[4][directions % 4],
-                               np.eye(self.n_agents, dtype=np.float32)[agents]], axis=1)
-
-    def critic(self, states: np.ndarray, agents: np.ndarray) -> np.ndarray:
+    def encode(self, states: np.ndarray, agents: np.ndarray) -> np.ndarray:
         """states [B, state_size] uint8 -> [B, critic_dim]."""
         b = len(states)
         cells = self.width * self.height * 3
@@ -73,17 +64,6 @@ def mlp(n_in: int, hidden: int, n_out: int, head_gain: float) -> nn.Sequential:
     return nn.Sequential(
         nn.LayerNorm(n_in), _layer(n_in, hidden), nn.ReLU(), nn.LayerNorm(hidden),
         _layer(hidden, hidden), nn.ReLU(), nn.LayerNorm(hidden), _layer(hidden, n_out, head_gain))
-
-
-class Actor(nn.Module):
-    """Shared by all agents: logits over the 7 primitive actions."""
-
-    def __init__(self, n_in: int, hidden: int = 64) -> None:
-        super().__init__()
-        self.net = mlp(n_in, hidden, N_ACTIONS, head_gain=0.01)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x)
 
 
 class Critic(nn.Module):

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from llm4marl.datasets.store import atomic_write, atomic_write_bytes
+from llm4marl.datasets.files import atomic_write, atomic_write_bytes
 from llm4marl.distill import metrics as M
 from llm4marl.envs import resolve
 from llm4marl.errors import UserError

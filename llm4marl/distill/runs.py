@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from llm4marl.datasets.store import atomic_write
+from llm4marl.datasets.files import atomic_write
 from llm4marl.errors import UserError
 
 CONFIG, METRICS, LATEST, BEST = "config.json", "metrics.parquet", "checkpoint-latest.pt", "checkpoint-best.pt"

@@ -1,16 +1,20 @@
-"""Stage three, ``train``: MAPPO with a KL term toward the teacher, annealed to zero.
+"""Stage three, ``train``: MAPPO with a KL term toward the teacher.
 
-    L = L_RL + lambda_t * mean over labelled agent-steps of KL(pi_T || pi_theta),
-    lambda_t = teacher_coef * max(0, 1 - env_steps / anneal_steps)
+    L = L_RL + lambda_t * mean over labelled agent-steps of KL(pi_T || pi_theta)
 
-One actor shared by the agents (local view + direction + agent id), a centralised critic on the
-env's ``state()`` (+ agent id), GAE, clipped surrogate and clipped value loss, value normalisation,
-entropy bonus, gradient clipping, ``num_envs`` envs stepped in turn. ``teacher_coef = 0`` (or no
-teacher) is plain MAPPO, and on a single-agent env plain PPO: the baselines are this same code.
+lambda_t follows ``--schedule`` (distill/schedules.py: linear to 0 at ``anneal_steps`` by default).
+One actor shared by the agents (``--actor``: the local view, or the agent's remembered map; see
+distill/actors.py), a centralised critic on the env's ``state()`` (+ agent id), GAE, clipped
+surrogate and clipped value loss, value normalisation, entropy bonus, gradient clipping,
+``num_envs`` envs stepped in turn. ``teacher_coef = 0`` (or no teacher) is plain MAPPO, and on a
+single-agent env plain PPO: the baselines are this same code.
 
-Episodes that hit ``max_steps`` are treated as ended (no bootstrap through a time limit), as in
-CleanRL. Each iteration: collect ``rollout_steps`` steps of every env, then ``epochs`` passes of
-``minibatches`` minibatches.
+Each iteration, read top to bottom in :meth:`Trainer.iteration`: collect ``rollout_steps`` steps of
+every env (the teacher's pi_T recorded beside each agent-step), compute advantages, then
+``epochs`` passes of ``minibatches`` minibatches of the full loss and, with ``distill_epochs``,
+that many actor-only passes of KL alone over the labelled agent-steps (its own optimiser, its step
+size scaled by lambda_t / lambda_0). Episodes that hit ``max_steps`` are treated as ended (no
+bootstrap through a time limit), as in CleanRL.
 """
 
 from __future__ import annotations
@@ -20,117 +24,36 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from llm4marl.datasets.store import Dataset, atomic_write_bytes, atomic_write_parquet
-from llm4marl.distill.losses import (
-    RunningNorm,
-    clipped_value_loss,
-    gae,
-    kl_to_teacher,
-    ppo_policy_loss,
-    teacher_coef,
-)
-from llm4marl.distill.networks import N_ACTIONS, Actor, Critic, Encoder
+from llm4marl.datasets.files import atomic_write_bytes, atomic_write_parquet
+from llm4marl.datasets.store import Dataset
+from llm4marl.distill import schedules
+from llm4marl.distill.actors import build_actor, observe
+from llm4marl.distill.config import TrainConfig, check
+from llm4marl.distill.losses import RunningNorm, clipped_value_loss, gae, kl_to_teacher, ppo_policy_loss
+from llm4marl.distill.networks import N_ACTIONS, Critic, CriticInput
+from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
-from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, parse_teacher
+from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
 from llm4marl.pipeline.situation import SituationTracker
-from llm4marl.pipeline.teacher import AGGREGATES
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every default with its source: [M] the MAPPO reference (marlbenchmark/on-policy, NOTES.md),
-    [P] our CPU pilot (NOTES.md), [L] LLM4Teach, [O] our choice."""
-
-    env: str
-    out: Path
-    labels: Path | None = None        # a labelled dataset of the same env (stage two)
-    teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
-    teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
-    anneal_steps: int = 200_000       # env steps over which lambda decays to 0 [O]
-    total_steps: int = 500_000        # env steps [O]
-    num_envs: int = 16                # [P]
-    rollout_steps: int = 128          # per env per iteration [P]
-    epochs: int = 5                   # [O] (MAPPO uses 15 for hard tasks; 5 keeps CPU iterations short)
-    minibatches: int = 1              # [M]
-    lr: float = 5e-4                  # [M]
-    adam_eps: float = 1e-5            # [M]
-    gamma: float = 0.99               # [M]
-    gae_lambda: float = 0.95          # [M]
-    clip: float = 0.2                 # [M], value clipped too
-    entropy_coef: float = 0.01        # [M]
-    value_coef: float = 1.0           # [M]
-    max_grad_norm: float = 10.0       # [M]
-    huber_delta: float = 10.0         # [M]
-    hidden: int = 64                  # [M]
-    seed: int = 0
-    eval_every: int = 10              # iterations between greedy evaluations [O]
-    eval_episodes: int = 20           # fixed seeds [O]
-    teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
-    aggregate: str | None = None      # its debate rounds: last | mean | first (= no debate); None: the label run's
-    refresh: bool = True              # label situations the store lacks, with the store's own teacher
-    refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
-
-    @property
-    def group(self) -> str:
-        """``label`` or, by default, e.g. "MAPPO", "MAPPO+labels", "PPO+uniform" (PPO: one agent)."""
-        if self.label:
-            return self.label
-        agents = self.env_kwargs.get("agents", resolve(self.env).defaults.get("agents", 1))
-        algo = "PPO" if agents == 1 else "MAPPO"
-        kind = self.teacher_kind
-        return algo if kind is None or self.teacher_coef == 0 else f"{algo}+{kind}"
-
-    @property
-    def teacher_kind(self) -> str | None:
-        if self.teacher is not None:
-            return self.teacher
-        return "labels" if self.labels is not None else None
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["out"], d["labels"] = str(self.out), None if self.labels is None else str(self.labels)
-        return d
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        d = {k: v for k, v in d.items() if k in known}
-        d["out"] = Path(d["out"])
-        d["labels"] = None if d.get("labels") is None else Path(d["labels"])
-        return cls(**d)
-
-
+__all__ = ["TrainConfig", "Trainer", "TrainingDiverged", "train"]
 log = logging.getLogger(__name__)
+TRAIN_EVAL_SEED = 10_000  # training's periodic greedy evaluation (eval uses 20,000 on: never the same episodes)
 
 
 class TrainingDiverged(UserError):
     pass
-
-
-def _check(config: TrainConfig) -> None:
-    for name in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches"):
-        if getattr(config, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')} must be at least 1.")
-    if config.teacher_coef < 0:
-        raise UserError("--teacher-coef must be >= 0.")
-    if config.teacher is not None:
-        parse_teacher(config.teacher)
-    if config.aggregate is not None and config.aggregate not in AGGREGATES:
-        raise UserError(f"unknown aggregate {config.aggregate!r}; choose {', '.join(AGGREGATES)}.")
 
 
 def with_dataset_env(config: TrainConfig) -> TrainConfig:
@@ -145,7 +68,7 @@ class Trainer:
     """Holds everything that evolves; :meth:`iteration` is one collect-then-update step."""
 
     def __init__(self, config: TrainConfig) -> None:
-        _check(config)
+        check(config)
         config = with_dataset_env(config)
         self.config = config
         spec = resolve(config.env)
@@ -161,14 +84,23 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
-        self.encoder = Encoder(self.envs[0])
-        self.actor = Actor(self.encoder.actor_dim, config.hidden)
-        self.critic = Critic(self.encoder.critic_dim, config.hidden)
+        self.actor_input, self.actor = build_actor(config.actor, self.envs[0], config.hidden)
+        self.critic_input = CriticInput(self.envs[0])
+        self.critic = Critic(self.critic_input.dim, config.hidden)
         self.optim = torch.optim.Adam([*self.actor.parameters(), *self.critic.parameters()], lr=config.lr,
                                       eps=config.adam_eps)
+        self.distill_optim = torch.optim.Adam(self.actor.parameters(), lr=config.lr, eps=config.adam_eps)
+        self.recurrent = getattr(self.actor, "recurrent", False)
+        if self.recurrent and config.rollout_steps % config.chunk_length:
+            raise UserError(f"--rollout-steps ({config.rollout_steps}) must be a multiple of chunk_length "
+                            f"({config.chunk_length}) for the recurrent actor.")
+        #: the recurrent actor's hidden state of every agent of every env, zeroed at each episode's start
+        self.hidden = self.actor.initial(config.num_envs * self.n_agents) if self.recurrent else None
         self.value_norm = RunningNorm()
-        self.trackers = [SituationTracker(env, oracle=self.teacher is not None and self.teacher.source == "oracle")
-                         for env in self.envs]
+        self.student_return = schedules.RunningReturn()
+        self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
+        oracle = self.teacher is not None and self.teacher.source == "oracle"
+        self.trackers = [SituationTracker(env, oracle=oracle) for env in self.envs]
         self.episodes_started = 0
         self.env_steps = 0
         self.iteration_done = 0
@@ -180,8 +112,20 @@ class Trainer:
         self.history: list[tuple[int, list[dict[str, int]]]] = [(0, [])] * config.num_envs
         for e in range(config.num_envs):
             self._reset(e)
+        if self.teacher is not None and config.schedule == "adaptive":
+            self.teacher_return = self._teacher_alone_return()
 
     # -- envs ---------------------------------------------------------------------------------------
+    @property
+    def _tracking(self) -> bool:
+        """Whether the trackers must follow every step: the actor reads the agents' memory, or the
+        teacher may be asked (any step of an adaptive schedule, while lambda > 0 otherwise)."""
+        if self.actor_input.needs_memory:
+            return True
+        if self.teacher is None:
+            return False
+        return self.config.schedule == "adaptive" or self._coef() > 0
+
     def _reset(self, e: int) -> None:
         seed = episode_seed(self.config.seed, self.episodes_started)
         self.episodes_started += 1
@@ -191,46 +135,67 @@ class Trainer:
             self.obs[e] = obs
         else:
             self.obs.append(obs)
-        if self.teacher is not None:
+        if self.teacher is not None or self.actor_input.needs_memory:
             self.trackers[e].reset(obs)
+        if self.hidden is not None:
+            self.hidden[e * self.n_agents:(e + 1) * self.n_agents] = 0.0
         self.ep_return[e], self.ep_length[e] = 0.0, 0
 
     def _inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Actor input, critic input and alive mask of every agent of every env: [envs x agents, ...]."""
         n = self.n_agents
-        images, dirs, states = [], [], []
         alive = np.zeros((len(self.envs), n), dtype=np.float32)
         for e, env in enumerate(self.envs):
-            state = env.state()
-            for a, name in enumerate(env.possible_agents):
-                ob = self.obs[e].get(name)
-                if ob is None:
-                    images.append(np.zeros((env.view_size, env.view_size, 3), np.uint8))
-                    dirs.append(0)
-                else:
-                    images.append(ob["image"])
-                    dirs.append(ob["direction"])
-                    alive[e, a] = 1.0
-                states.append(state)
-        agents = np.tile(np.arange(n), len(self.envs))
-        actor_in = self.encoder.actor(np.stack(images), np.asarray(dirs), agents)
-        critic_in = self.encoder.critic(np.stack(states), agents)
+            for name in self.obs[e]:
+                alive[e, env.agent_index[name]] = 1.0
+        actor_in = observe(self.actor_input, self.envs, self.obs, self.trackers)
+        states = np.repeat(np.stack([env.state() for env in self.envs]), n, axis=0)
+        critic_in = self.critic_input.encode(states, np.tile(np.arange(n), len(self.envs)))
         return actor_in, critic_in, alive.reshape(-1)
+
+    # -- lambda_t -----------------------------------------------------------------------------------
+    def _coef(self) -> float:
+        cfg = self.config
+        if self.teacher is None:
+            return 0.0
+        if cfg.schedule == "llm4teach":
+            return schedules.llm4teach(self.iteration_done, cfg.teacher_coef)
+        if cfg.schedule == "adaptive":
+            if self.env_steps >= cfg.anneal_steps:
+                return 0.0
+            return schedules.adaptive(self.student_return.value, self.teacher_return, cfg.teacher_coef)
+        return schedules.linear(self.env_steps, cfg.teacher_coef, cfg.anneal_steps)
+
+    def _teacher_alone_return(self) -> float:
+        """The teacher's mean return acting alone (sampled pi_T) on training's evaluation seeds."""
+        assert self.teacher is not None
+        counts = [0, 0]
+        _, ret, _ = play(self.env_id, teacher_policy(self.teacher, False, TRAIN_EVAL_SEED, counts),
+                         self.config.eval_episodes, TRAIN_EVAL_SEED, tracker=True,
+                         oracle=self.teacher.source == "oracle", **self.config.env_kwargs)
+        return ret
 
     # -- one iteration ------------------------------------------------------------------------------
     def iteration(self) -> dict[str, float]:
         cfg = self.config
         started = time.perf_counter()
         T, B = cfg.rollout_steps, cfg.num_envs * self.n_agents
-        coef = teacher_coef(self.env_steps, cfg.teacher_coef, cfg.anneal_steps) if self.teacher else 0.0
-        buf_actor = np.zeros((T, B, self.encoder.actor_dim), np.float32)
-        buf_critic = np.zeros((T, B, self.encoder.critic_dim), np.float32)
+        coef = self._coef()
+        tracking = self._tracking
+        buf_actor = np.zeros((T, B, self.actor_input.dim), np.float32)
+        buf_critic = np.zeros((T, B, self.critic_input.dim), np.float32)
         buf = {k: np.zeros((T, B), np.float32) for k in ("act", "logp", "val", "rew", "done", "alive", "has_t")}
         buf_teacher = np.zeros((T, B, N_ACTIONS), np.float32)
+        buf_hidden = torch.zeros(T, B, self.hidden.shape[1]) if self.hidden is not None else None
         hits = asked = 0
         for t in range(T):
             actor_in, critic_in, alive = self._inputs()
             with torch.no_grad():
-                logits = self.actor(torch.from_numpy(actor_in))
+                if self.hidden is not None:
+                    buf_hidden[t] = self.hidden
+                    logits, self.hidden = self.actor.step(torch.from_numpy(actor_in), self.hidden)
+                else:
+                    logits = self.actor(torch.from_numpy(actor_in))
                 dist = torch.distributions.Categorical(logits=logits)
                 actions = dist.sample()
                 logp = dist.log_prob(actions)
@@ -267,7 +232,7 @@ class Trainer:
                     success = bool(next(iter(infos.values()))["success"]) if infos else False
                     self.finished.append((float(self.ep_return[e]), int(self.ep_length[e]), success))
                     self._reset(e)
-                elif self.teacher is not None and coef > 0:
+                elif tracking:
                     self.trackers[e].update(obs)
             self.env_steps += cfg.num_envs
         _, last_critic, _ = self._inputs()
@@ -278,41 +243,45 @@ class Trainer:
         self.value_norm.update(returns[tensors["alive"] > 0])
         new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and coef > 0 else 0
         stats = self._update(torch.from_numpy(buf_actor), torch.from_numpy(buf_critic), tensors, adv, returns,
-                             torch.from_numpy(buf_teacher), coef)
+                             torch.from_numpy(buf_teacher), coef, buf_hidden)
         self.iteration_done += 1
         episodes, self.finished = self.finished, []
+        mean_return = float(np.mean([r for r, *_ in episodes])) if episodes else math.nan
+        if episodes:
+            self.student_return.update(mean_return, len(episodes))
         seconds = time.perf_counter() - started
         return {
             "iteration": self.iteration_done, "env_steps": self.env_steps, "episodes": len(episodes),
             "success_rate": float(np.mean([s for *_, s in episodes])) if episodes else math.nan,
-            "mean_return": float(np.mean([r for r, *_ in episodes])) if episodes else math.nan,
+            "mean_return": mean_return,
             "episode_length": float(np.mean([n for _, n, _ in episodes])) if episodes else math.nan,
             "teacher_coef": coef, "label_hit_rate": hits / asked if asked else math.nan,
-            "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, **stats,
+            "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, "seconds": seconds,
+            "teacher_return": self.teacher_return, **stats,
         }
 
     def _update(self, actor_in: torch.Tensor, critic_in: torch.Tensor, buf: dict[str, torch.Tensor],
-                adv: torch.Tensor, returns: torch.Tensor, teacher: torch.Tensor, coef: float) -> dict[str, float]:
+                adv: torch.Tensor, returns: torch.Tensor, teacher: torch.Tensor, coef: float,
+                hidden: torch.Tensor | None = None) -> dict[str, float]:
         cfg = self.config
         flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731 - [T, B, ...] -> [T*B, ...]
-        actor_in, critic_in, teacher = flat(actor_in), flat(critic_in), flat(teacher)
+        keep = flat(buf["alive"]) > 0
+        batch = (_Chunks(self.actor, actor_in, hidden, buf["done"], keep, cfg.chunk_length) if hidden is not None
+                 else _Rows(self.actor, flat(actor_in)[keep]))
+        critic_in, teacher = flat(critic_in), flat(teacher)
         act, old_logp, old_val = flat(buf["act"]).long(), flat(buf["logp"]), flat(buf["val"])
-        alive, has_t = flat(buf["alive"]), flat(buf["has_t"])
-        adv, returns = flat(adv), flat(returns)
-        keep = alive > 0
-        actor_in, critic_in, teacher, act, old_logp, old_val, adv, returns, has_t = (
-            x[keep] for x in (actor_in, critic_in, teacher, act, old_logp, old_val, adv, returns, has_t))
+        has_t, adv, returns = flat(buf["has_t"]), flat(adv), flat(returns)
+        critic_in, teacher, act, old_logp, old_val, adv, returns, has_t = (
+            x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t))
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
-        n = len(act)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                   "clip_fraction", "kl_to_teacher")}
         count = 0
+        params = [*self.actor.parameters(), *self.critic.parameters()]
         for _ in range(cfg.epochs):
-            order = torch.randperm(n)
-            for idx in order.chunk(cfg.minibatches):
-                logits = self.actor(actor_in[idx])
-                logp_all = torch.log_softmax(logits, -1)
+            for minibatch in batch.minibatches(cfg.minibatches):
+                idx, logp_all = batch.log_probs(minibatch)
                 new_logp = logp_all.gather(1, act[idx, None]).squeeze(1)
                 policy_loss, approx_kl, clip_frac = ppo_policy_loss(new_logp, old_logp[idx], adv[idx], cfg.clip)
                 entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
@@ -320,15 +289,7 @@ class Trainer:
                 value_loss = clipped_value_loss(values, old_val_n[idx], returns_n[idx], cfg.clip, cfg.huber_delta)
                 kl = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
                 loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + coef * kl
-                if not torch.isfinite(loss):
-                    raise TrainingDiverged(
-                        f"the loss became {loss.item()} at iteration {self.iteration_done + 1}; training stopped. "
-                        f"The last good checkpoint is {cfg.out / LATEST}; lower --lr or --teacher-coef.")
-                self.optim.zero_grad()
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_([*self.actor.parameters(), *self.critic.parameters()],
-                                               cfg.max_grad_norm)
-                self.optim.step()
+                self._step(self.optim, loss, params)
                 for k, v in (("policy_loss", policy_loss), ("value_loss", value_loss), ("entropy", entropy),
                              ("approx_kl", approx_kl), ("clip_fraction", clip_frac), ("kl_to_teacher", kl)):
                     sums[k] += float(v.detach())
@@ -336,23 +297,58 @@ class Trainer:
         out = {k: v / count for k, v in sums.items()}
         if not has_t.any():
             out["kl_to_teacher"] = math.nan
+        out["kl_after_distill"] = math.nan
+        if cfg.distill_epochs > 0 and coef > 0 and has_t.any():
+            out["kl_after_distill"] = self._distill(batch, teacher, has_t, coef)
         return out
 
-    # -- evaluation ---------------------------------------------------------------------------------
-    def evaluate(self, episodes: int, greedy: bool = True, seed_base: int = 10_000) -> dict[str, float]:
-        """Fixed seeds, fresh envs; the training state is untouched."""
-        from llm4marl.distill.evaluate import actor_policy, play
+    def _distill(self, batch: _Rows | _Chunks, teacher: torch.Tensor, has_t: torch.Tensor, coef: float) -> float:
+        """Actor-only passes of KL(pi_T || pi_theta) over the labelled agent-steps; the step size
+        follows lambda_t / lambda_0. Returns the KL over them after the last pass."""
+        cfg = self.config
+        for group in self.distill_optim.param_groups:
+            group["lr"] = cfg.lr * min(1.0, coef / cfg.teacher_coef)
+        params = list(self.actor.parameters())
+        labelled = torch.nonzero(has_t > 0).squeeze(1)
+        for _ in range(cfg.distill_epochs):
+            for minibatch in batch.minibatches(cfg.distill_minibatches, labelled):
+                idx, logp_all = batch.log_probs(minibatch)
+                self._step(self.distill_optim, kl_to_teacher(teacher[idx], logp_all, has_t[idx]), params)
+        with torch.no_grad():
+            kl, n = 0.0, 0
+            for minibatch in batch.minibatches(1, labelled):
+                idx, logp_all = batch.log_probs(minibatch)
+                kl += float(kl_to_teacher(teacher[idx], logp_all, has_t[idx])) * float(has_t[idx].sum())
+                n += int(has_t[idx].sum())
+            return kl / n
 
-        successes, ret, length = play(self.env_id, actor_policy(self.actor, self.encoder, greedy, seed_base),
-                                      episodes, seed_base, **self.config.env_kwargs)
+    def _step(self, optim: torch.optim.Optimizer, loss: torch.Tensor, params: list[torch.nn.Parameter]) -> None:
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(
+                f"the loss became {loss.item()} at iteration {self.iteration_done + 1}; training stopped. "
+                f"The last good checkpoint is {self.config.out / LATEST}; lower --lr or --teacher-coef.")
+        optim.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, self.config.max_grad_norm)
+        optim.step()
+
+    # -- evaluation ---------------------------------------------------------------------------------
+    def evaluate(self, episodes: int, greedy: bool = True, seed_base: int = TRAIN_EVAL_SEED) -> dict[str, float]:
+        """Fixed seeds, fresh envs; the training state is untouched."""
+        successes, ret, length = play(self.env_id, ActorPolicy(self.actor, self.actor_input, greedy, seed_base),
+                                      episodes, seed_base, tracker=self.actor_input.needs_memory,
+                                      **self.config.env_kwargs)
         return {"eval_success_rate": successes / episodes, "eval_mean_return": ret, "eval_episode_length": length}
 
     # -- checkpoints --------------------------------------------------------------------------------
     def save(self, path: Path) -> None:
         state = {
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "optim": self.optim.state_dict(),
-            "value_norm": self.value_norm.state_dict(), "torch_rng": torch.get_rng_state(),
-            "iteration": self.iteration_done, "env_steps": self.env_steps, "config": self.config.to_json(),
+            "distill_optim": self.distill_optim.state_dict(), "value_norm": self.value_norm.state_dict(),
+            "student_return": self.student_return.state_dict(), "teacher_return": self.teacher_return,
+            "torch_rng": torch.get_rng_state(), "iteration": self.iteration_done, "env_steps": self.env_steps,
+            "actor_hidden": self.hidden,
+            "config": self.config.to_json(),
         }
         save_checkpoint(path, state)
 
@@ -368,24 +364,84 @@ class Trainer:
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.optim.load_state_dict(state["optim"])
+        if "distill_optim" in state:  # checkpoints of earlier versions have none (nor a distillation pass)
+            self.distill_optim.load_state_dict(state["distill_optim"])
+            self.student_return.load_state_dict(state["student_return"])
+            self.teacher_return = state["teacher_return"]
         self.value_norm.load_state_dict(state["value_norm"])
+        if self.hidden is not None:
+            self.hidden = state["actor_hidden"]
         torch.set_rng_state(state["torch_rng"])
         self.iteration_done, self.env_steps = state["iteration"], state["env_steps"]
         extra = json.loads((run / STATE).read_text())
+        follow = self.teacher is not None or self.actor_input.needs_memory
         for e, (seed, actions) in enumerate(extra["history"]):
             env = self.envs[e]
             obs, _ = env.reset(seed=seed)
-            if self.teacher is not None:
+            if follow:
                 self.trackers[e].reset(obs)
             for step_actions in actions:
                 obs, *_ = env.step(step_actions)
-                if self.teacher is not None:
+                if follow:
                     self.trackers[e].update(obs)
             self.obs[e] = obs
             self.history[e] = (seed, [dict(a) for a in actions])
         self.episodes_started = extra["episodes_started"]
         self.ep_return = np.asarray(extra["ep_return"], dtype=np.float64)
         self.ep_length = np.asarray(extra["ep_length"], dtype=np.int64)
+
+
+class _Rows:
+    """A feed-forward actor's minibatches: any set of (alive) agent-steps, ``x`` their inputs."""
+
+    def __init__(self, actor: torch.nn.Module, x: torch.Tensor) -> None:
+        self.actor, self.x = actor, x
+
+    def minibatches(self, k: int, among: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """``k`` random minibatches of the agent-steps (of ``among``, if given)."""
+        order = torch.randperm(len(self.x)) if among is None else among[torch.randperm(len(among))]
+        return list(order.chunk(k))
+
+    def log_probs(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return idx, torch.log_softmax(self.actor(self.x[idx]), -1)
+
+
+class _Chunks:
+    """A recurrent actor's minibatches, as rMAPPO trains them: chunks of ``length`` consecutive
+    steps of one agent, each replayed from the hidden state stored at its start (zeroed where an
+    episode begins inside it). Agent-steps are numbered as the alive ones of [T, B] flattened."""
+
+    def __init__(self, actor: torch.nn.Module, x: torch.Tensor, hidden: torch.Tensor, done: torch.Tensor,
+                 keep: torch.Tensor, length: int) -> None:
+        T, B = x.shape[:2]
+        self.actor, self.x, self.hidden, self.length = actor, x, hidden, length
+        self.starts = torch.cat([torch.zeros(1, B), done[:-1]])  # an episode begins after a done
+        self.keep = keep.reshape(T, B)
+        position = torch.cumsum(keep.long(), 0) - 1              # index among the alive agent-steps
+        self.position = torch.where(keep, position, -1).reshape(T, B)
+        t0, b = torch.meshgrid(torch.arange(0, T, length), torch.arange(B), indexing="ij")
+        self.t0, self.b = t0.reshape(-1), b.reshape(-1)          # one entry per chunk
+
+    def minibatches(self, k: int, among: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """``k`` random sets of chunks (those holding any agent-step of ``among``, if given)."""
+        chunks = torch.arange(len(self.t0))
+        if among is not None:
+            wanted = torch.zeros(int(self.keep.sum()), dtype=torch.bool)
+            wanted[among] = True
+            steps = self.position[self._rows(chunks)]            # [L, C]
+            hit = ((steps >= 0) & wanted[steps.clamp_min(0)]).any(0)
+            chunks = chunks[hit]
+        return list(chunks[torch.randperm(len(chunks))].chunk(k))
+
+    def _rows(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        t = self.t0[chunks][None, :] + torch.arange(self.length)[:, None]   # [L, C]
+        return t, self.b[chunks][None, :].expand_as(t)
+
+    def log_probs(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        t, b = self._rows(chunks)
+        logits = self.actor.sequence(self.x[t, b], self.hidden[self.t0[chunks], self.b[chunks]], self.starts[t, b])
+        alive = self.keep[t, b]
+        return self.position[t, b][alive], torch.log_softmax(logits[alive], -1)
 
 
 class _Refresher:
@@ -434,9 +490,9 @@ class _Refresher:
 
 
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",
-                  "kl_to_teacher", "teacher_coef", "label_hit_rate", "new_labels", "sps", "policy_loss",
-                  "value_loss", "entropy", "approx_kl", "clip_fraction", "eval_success_rate", "eval_mean_return",
-                  "eval_episode_length")
+                  "kl_to_teacher", "kl_after_distill", "teacher_coef", "teacher_return", "label_hit_rate",
+                  "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
+                  "clip_fraction", "eval_success_rate", "eval_mean_return", "eval_episode_length")
 
 
 def _write_metrics(path: Path, rows: list[dict[str, float]]) -> None:

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from llm4marl.datasets.store import file_sha256
+from llm4marl.datasets.files import file_sha256
 from llm4marl.errors import UserError
 
 GGUF_MAGIC = b"GGUF"

@@ -1,0 +1,106 @@
+"""The settings of one training run (``llm4marl train``): one frozen dataclass, saved as the run's
+config.json. Every default names its source."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from llm4marl.distill.actors import ACTORS
+from llm4marl.distill.schedules import SCHEDULES
+from llm4marl.distill.teacher import parse_teacher
+from llm4marl.envs import resolve
+from llm4marl.errors import UserError
+from llm4marl.pipeline.teacher import AGGREGATES
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every default with its source: [M] the MAPPO reference (marlbenchmark/on-policy, NOTES.md),
+    [P] our CPU pilot (NOTES.md), [L] LLM4Teach, [O] our choice."""
+
+    env: str
+    out: Path
+    labels: Path | None = None        # a labelled dataset of the same env (stage two)
+    teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
+    teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
+    anneal_steps: int = 200_000       # env steps over which lambda decays to 0 [O]
+    total_steps: int = 500_000        # env steps [O]
+    num_envs: int = 16                # [P]
+    rollout_steps: int = 128          # per env per iteration [P]
+    epochs: int = 5                   # [O] (MAPPO uses 15 for hard tasks; 5 keeps CPU iterations short)
+    minibatches: int = 1              # [M]
+    lr: float = 5e-4                  # [M]
+    adam_eps: float = 1e-5            # [M]
+    gamma: float = 0.99               # [M]
+    gae_lambda: float = 0.95          # [M]
+    clip: float = 0.2                 # [M], value clipped too
+    entropy_coef: float = 0.01        # [M]
+    value_coef: float = 1.0           # [M]
+    max_grad_norm: float = 10.0       # [M]
+    huber_delta: float = 10.0         # [M]
+    hidden: int = 64                  # [M]
+    actor: str = "view"               # view (local view, MLP) | gru (+ GRU) | map (remembered map, CNN) [O]
+    chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
+    distill_epochs: int = 0           # extra actor-only passes over the batch's labelled steps, loss lambda*KL [O]
+    distill_minibatches: int = 4      # minibatches of each of those passes [O]
+    schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive (distill/schedules.py) [O]
+    seed: int = 0
+    eval_every: int = 10              # iterations between greedy evaluations [O]
+    eval_episodes: int = 20           # fixed seeds [O]
+    teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
+    aggregate: str | None = None      # its debate rounds: last | mean | first (= no debate); None: the label run's
+    refresh: bool = True              # label situations the store lacks, with the store's own teacher
+    refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
+
+    @property
+    def group(self) -> str:
+        """``label`` or, by default, e.g. "MAPPO", "MAPPO+labels", "PPO+uniform" (PPO: one agent)."""
+        if self.label:
+            return self.label
+        agents = self.env_kwargs.get("agents", resolve(self.env).defaults.get("agents", 1))
+        algo = "PPO" if agents == 1 else "MAPPO"
+        kind = self.teacher_kind
+        return algo if kind is None or self.teacher_coef == 0 else f"{algo}+{kind}"
+
+    @property
+    def teacher_kind(self) -> str | None:
+        if self.teacher is not None:
+            return self.teacher
+        return "labels" if self.labels is not None else None
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["out"], d["labels"] = str(self.out), None if self.labels is None else str(self.labels)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        d = {k: v for k, v in d.items() if k in known}
+        d["out"] = Path(d["out"])
+        d["labels"] = None if d.get("labels") is None else Path(d["labels"])
+        return cls(**d)
+
+
+def check(config: TrainConfig) -> None:
+    """Refuse settings that cannot work, with one line each."""
+    for name in ("total_steps", "num_envs", "rollout_steps", "epochs", "minibatches", "distill_minibatches",
+                 "chunk_length"):
+        if getattr(config, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1.")
+    if config.distill_epochs < 0:
+        raise UserError("--distill-epochs must be >= 0.")
+    if config.actor not in ACTORS:
+        raise UserError(f"unknown --actor {config.actor!r}; choose {', '.join(ACTORS)}.")
+    if config.schedule not in SCHEDULES:
+        raise UserError(f"unknown --schedule {config.schedule!r}; choose {', '.join(SCHEDULES)}.")
+    if config.teacher_coef < 0:
+        raise UserError("--teacher-coef must be >= 0.")
+    if config.teacher is not None:
+        parse_teacher(config.teacher)
+    if config.aggregate is not None and config.aggregate not in AGGREGATES:
+        raise UserError(f"unknown aggregate {config.aggregate!r}; choose {', '.join(AGGREGATES)}.")

@@ -1,0 +1,58 @@
+"""lambda_t, the weight of the KL term toward the teacher (``--schedule``), as small pure functions.
+
+- ``linear`` (the paper's): from ``teacher_coef`` at step 0 to 0 at ``anneal_steps`` env steps.
+- ``llm4teach`` (LLM4Teach's ``c``): ``teacher_coef`` (10 there) minus 0.005 per iteration, never
+  below 0.1, and 0 from iteration 3,000 on.
+- ``adaptive`` (ours): ``teacher_coef * clip(1 - R_student / R_teacher, 0, 1)``, where R_teacher is
+  the teacher's own mean return, measured once by letting it act alone, and R_student the student's
+  mean training return over recent episodes: the teacher's weight falls as the student's return
+  reaches the teacher's, and comes back if the student falls behind again. A teacher that earns
+  nothing gets no weight. Past ``anneal_steps`` lambda is 0, as with ``linear``.
+"""
+
+from __future__ import annotations
+
+SCHEDULES = ("linear", "llm4teach", "adaptive")
+LLM4TEACH_STEP, LLM4TEACH_FLOOR, LLM4TEACH_OFF = 0.005, 0.1, 3000
+
+
+def linear(env_steps: int, coef0: float, anneal_steps: int) -> float:
+    """lambda_t: linear from ``coef0`` at step 0 to 0 at ``anneal_steps`` (and 0 after)."""
+    if anneal_steps <= 0:
+        return 0.0
+    return coef0 * max(0.0, 1.0 - env_steps / anneal_steps)
+
+
+def llm4teach(iteration: int, coef0: float) -> float:
+    """LLM4Teach's teacher coefficient at ``iteration`` (from 0)."""
+    if iteration >= LLM4TEACH_OFF:
+        return 0.0
+    return max(LLM4TEACH_FLOOR, coef0 - LLM4TEACH_STEP * iteration)
+
+
+def adaptive(student_return: float, teacher_return: float, coef0: float) -> float:
+    """``coef0 * clip(1 - student / teacher, 0, 1)``; 0 for a teacher with no positive return."""
+    if not teacher_return > 0:
+        return 0.0
+    return coef0 * min(1.0, max(0.0, 1.0 - student_return / teacher_return))
+
+
+class RunningReturn:
+    """The student's recent mean training return: an exponential average over iterations, weighted
+    by the episodes each finished (an iteration that finished none leaves it as it was)."""
+
+    def __init__(self, episodes: float = 20.0) -> None:
+        self.value, self.weight, self.episodes = 0.0, 0.0, episodes
+
+    def update(self, mean_return: float, n: int) -> None:
+        if n <= 0:
+            return
+        keep = max(0.0, 1.0 - n / self.episodes)
+        self.weight = keep * self.weight + n
+        self.value += (n / self.weight) * (mean_return - self.value)
+
+    def state_dict(self) -> dict[str, float]:
+        return {"value": self.value, "weight": self.weight, "episodes": self.episodes}
+
+    def load_state_dict(self, d: dict[str, float]) -> None:
+        self.value, self.weight, self.episodes = d["value"], d["weight"], d["episodes"]

@@ -1,0 +1,154 @@
+"""The student's options: what each actor sees, lambda schedules, the distillation pass."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from llm4marl.distill import schedules
+from llm4marl.distill.actors import MapInput, ViewInput, build_actor, observe
+from llm4marl.distill.config import TrainConfig
+from llm4marl.distill.evaluate import evaluate_run
+from llm4marl.distill.networks import CELL
+from llm4marl.distill.train import METRICS, Trainer, train
+from llm4marl.envs import make
+from llm4marl.errors import UserError
+from llm4marl.pipeline.situation import SituationTracker
+
+TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 1, "eval_every": 1, "eval_episodes": 2}
+
+
+def test_llm4teach_schedule():
+    assert schedules.llm4teach(0, 10.0) == 10.0
+    assert schedules.llm4teach(100, 10.0) == pytest.approx(9.5)
+    assert schedules.llm4teach(1980, 10.0) == pytest.approx(0.1)  # 10 - 0.005 * 1980 = 0.1
+    assert schedules.llm4teach(2500, 10.0) == pytest.approx(0.1)  # the floor
+    assert schedules.llm4teach(3000, 10.0) == 0.0 and schedules.llm4teach(5000, 10.0) == 0.0
+
+
+def test_adaptive_schedule_follows_the_gap_to_the_teacher():
+    assert schedules.adaptive(0.0, 0.8, 2.0) == 2.0
+    assert schedules.adaptive(0.4, 0.8, 2.0) == pytest.approx(1.0)
+    assert schedules.adaptive(0.8, 0.8, 2.0) == 0.0 and schedules.adaptive(0.9, 0.8, 2.0) == 0.0
+    assert schedules.adaptive(-1.0, 0.8, 2.0) == 2.0  # never above lambda_0
+    assert schedules.adaptive(0.3, 0.0, 2.0) == 0.0 and schedules.adaptive(0.3, math.nan, 2.0) == 0.0
+
+
+def test_running_return_weights_episodes():
+    r = schedules.RunningReturn(episodes=20)
+    r.update(1.0, 10)
+    assert r.value == pytest.approx(1.0)
+    r.update(0.0, 10)  # keeps half of the old weight (10 * 0.5 = 5) against 10 new episodes
+    assert r.value == pytest.approx(5 / 15)
+    r.update(0.5, 0)  # no episode finished: unchanged
+    assert r.value == pytest.approx(5 / 15)
+    r.update(0.2, 40)  # a full window of new episodes replaces the past
+    assert r.value == pytest.approx(0.2)
+
+
+def test_map_input_marks_the_agent_its_facing_and_what_it_sees_now():
+    env = make("RedBlueDoors-6x6")
+    obs, _ = env.reset(seed=3)
+    tracker = SituationTracker(env, oracle=False)
+    tracker.reset(obs)
+    inp = MapInput(env)
+    x = observe(inp, [env], [obs], [tracker])
+    assert x.shape == (2, inp.dim)
+    grid = x[:, : inp.channels * inp.width * inp.height].reshape(2, inp.channels, inp.width, inp.height)
+    for a in range(2):
+        px, py = tracker.positions[a]
+        me = grid[a, CELL]
+        assert me[px, py] == 1 and me.sum() == 1
+        facing = grid[a, CELL + 3: CELL + 7]
+        assert facing[tracker.directions[a], px, py] == 1 and facing.sum() == 1
+        in_view = grid[a, CELL + 1] > 0
+        assert np.array_equal(in_view, tracker.memory.seen_at[a] == tracker.memory.clock)
+        cells = grid[a, :CELL].sum(0)
+        assert np.all(cells == 3)  # type, colour and state one-hot in every cell (unseen is a type)
+    # the view input is the MAPPO one, whatever the tracker
+    view = observe(ViewInput(env), [env], [obs], [tracker])
+    assert view.shape == (2, ViewInput(env).dim)
+
+
+def test_every_actor_trains_evaluates_and_resumes_exactly(tmp_path: Path):
+    for actor in ("view", "gru", "map"):
+        kw = {**TINY, "teacher": "oracle", "actor": actor, "distill_epochs": 2}
+        full = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-full", total_steps=3 * 64, **kw))
+        train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-cut", total_steps=2 * 64, **kw))
+        resumed = train(TrainConfig(env="-", out=tmp_path / f"{actor}-cut", total_steps=3 * 64), resume=True)
+        drop = ("sps", "seconds")
+        strip = [{k: v for k, v in r.items() if k not in drop} for r in full.metrics]
+        again = [{k: v for k, v in r.items() if k not in drop} for r in resumed.metrics]
+        assert _nan_equal(strip, again), actor
+        assert not math.isnan(full.metrics[-1]["kl_after_distill"])
+        greedy, sampled = evaluate_run(tmp_path / f"{actor}-full", episodes=2, seed=1, save=False)
+        assert greedy.episodes == sampled.episodes == 2
+
+
+def _nan_equal(a: list[dict], b: list[dict]) -> bool:
+    norm = [[{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
+            for rows in (a, b)]
+    return norm[0] == norm[1]
+
+
+def test_a_replayed_chunk_gives_the_probabilities_actions_were_sampled_with(tmp_path: Path):
+    """With lr 0 nothing moves, so the PPO ratio of every agent-step must be exactly 1: the GRU
+    chunks replay the rollout's hidden states (an episode boundary inside a chunk included)."""
+    trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "g", actor="gru", lr=0.0, num_envs=4,
+                                  rollout_steps=64, minibatches=4))
+    for _ in range(3):
+        row = trainer.iteration()
+        assert abs(row["approx_kl"]) < 1e-6 and row["clip_fraction"] == 0.0
+    assert row["episodes"] > 0  # episodes ended inside chunks
+
+
+def test_the_distillation_pass_brings_the_student_closer_to_its_teacher(tmp_path: Path):
+    """Actor-only KL passes over a batch's labelled steps leave the student much closer to the
+    teacher there than it was during the RL epochs."""
+    before = {}
+    for passes in (0, 20):
+        torch.manual_seed(0)
+        trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / str(passes), teacher="oracle",
+                                      distill_epochs=passes, epochs=1, num_envs=4, rollout_steps=64))
+        row = trainer.iteration()
+        before[passes] = row
+    assert math.isnan(before[0]["kl_after_distill"])
+    assert before[20]["kl_after_distill"] < 0.5 * before[20]["kl_to_teacher"]
+
+
+def test_the_adaptive_schedule_measures_the_teacher_first(tmp_path: Path):
+    trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "a", teacher="oracle", schedule="adaptive",
+                                  **TINY))
+    assert trainer.teacher_return > 0.5  # the chooser alone solves DoorKey
+    row = trainer.iteration()
+    assert row["teacher_coef"] == pytest.approx(1.0)  # the student has earned nothing yet
+    trainer.student_return.update(trainer.teacher_return, 100)
+    assert trainer._coef() == 0.0
+
+
+def test_bad_student_settings(tmp_path: Path):
+    for kw, message in (({"actor": "brain"}, "unknown --actor 'brain'"),
+                        ({"schedule": "cosine"}, "unknown --schedule 'cosine'"),
+                        ({"distill_epochs": -1}, "--distill-epochs must be >= 0")):
+        with pytest.raises(UserError, match=message):
+            Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path, **kw))
+
+
+def test_build_actor_shapes():
+    env = make("LockedHallway-2Rooms")
+    env.reset(seed=0)
+    for kind in ("view", "gru", "map"):
+        inp, net = build_actor(kind, env, 32)
+        out = net.step(torch.zeros(5, inp.dim), net.initial(5))[0] if kind == "gru" else net(torch.zeros(5, inp.dim))
+        assert out.shape == (5, 7)
+
+
+def test_metrics_hold_the_new_columns(tmp_path: Path):
+    train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", total_steps=64, teacher="oracle", **TINY))
+    cols = pq.read_table(tmp_path / "r" / METRICS).column_names
+    assert {"kl_after_distill", "teacher_return", "seconds"} <= set(cols)
