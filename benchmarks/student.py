@@ -95,6 +95,8 @@ def main() -> None:
              "overrides": {**base, **parse_overrides(text)},
              "out": str(args.out / args.env / f"{name.replace(' ', '_')}-s{seed}")}
             for name, text in args.setting for seed in args.seeds]
+    from llm4marl.distill import metrics as M
+
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(run_one, jobs))
     cols = ("kl_start", "kl_third", "kl_end", "success_early", "success_late", "steps_to_50", "steps_to_90",
@@ -104,8 +106,9 @@ def main() -> None:
     summary = {}
     for name, _ in args.setting:
         mine = [r for r in results if r["name"] == name]
-        med = {c: float(np.nanmedian([r[c] for r in mine])) if any(not math.isnan(r[c]) for r in mine) else math.nan
-               for c in cols}
+        med = {c: M.median_steps([r[c] for r in mine]) if c.startswith("steps_to") else
+               float(np.nanmedian([r[c] for r in mine])) if any(not math.isnan(r[c]) for r in mine) else math.nan
+               for c in cols}  # steps to a level: a seed that never got there counts as infinitely many
         summary[name] = {"median": med, "runs": mine}
         print(f"{name:<22}" + "".join(f"{med[c]:>14,.3f}" if med[c] < 100 else f"{med[c]:>14,.0f}" for c in cols))
     if args.json:

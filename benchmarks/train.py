@@ -1,6 +1,8 @@
-"""Benchmark: trainer throughput with and without the teacher, and a first sample-efficiency look.
+"""Benchmark: trainer throughput with and without the teacher, per student setting, and a first
+sample-efficiency look.
 
     python benchmarks/train.py speed --labels DATA            # env-steps/s: no teacher, labels, uniform, oracle
+    python benchmarks/train.py students --env RedBlueDoors-6x6 # env-steps/s of each actor and setting
     python benchmarks/train.py curves --labels DATA --steps 300000 --seeds 0 1 2 --out runs/bench
 
 ``speed`` runs a few iterations of each teacher on RedBlueDoors-6x6 with 2 agents in one process,
@@ -50,6 +52,38 @@ def speed(args: argparse.Namespace) -> None:
         print(f"  teacher {name:<8} {r:>7,.0f} env-steps/s{extra}")
 
 
+#: Student settings (TrainConfig overrides), each with the chooser as teacher and lambda held > 0.
+STUDENTS = {
+    "view 5x1": {},
+    "view 15x4": {"epochs": 15, "minibatches": 4},
+    "gru 5x1": {"actor": "gru"},
+    "gru 5x1 d10 h128": {"actor": "gru", "distill_epochs": 10, "hidden": 128},
+    "gru 15x4 h128": {"actor": "gru", "epochs": 15, "minibatches": 4, "hidden": 128},
+    "map 5x1": {"actor": "map"},
+}
+
+
+def students(args: argparse.Namespace) -> None:
+    """Every student setting, iterations alternated in one process (2 torch threads): env-steps/s."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    tmp = Path(tempfile.mkdtemp())
+    trainers = {name: Trainer(TrainConfig(env=args.env, out=tmp / str(i), teacher="oracle", anneal_steps=10**9,
+                                          total_steps=10**9, **kw))
+                for i, (name, kw) in enumerate(STUDENTS.items()) if name in args.settings}
+    rates: dict[str, list[float]] = {n: [] for n in trainers}
+    for _ in range(args.iterations):
+        for name, trainer in trainers.items():
+            rates[name].append(trainer.iteration()["sps"])
+    base = float(np.median(rates["view 5x1"][1:])) if "view 5x1" in rates else math.nan
+    print(f"{args.env}, 16 envs x 128 steps, teacher: the chooser, {args.threads} torch threads, "
+          f"{args.iterations} iterations each alternated (first dropped)")
+    for name, values in rates.items():
+        r = float(np.median(values[1:]))
+        print(f"  {name:<18} {r:>7,.0f} env-steps/s   {r / base:.2f}x view 5x1")
+
+
 def steps_to(rows: list[dict], level: float) -> float:
     return M.steps_to([r["env_steps"] for r in rows], [r["success_rate"] for r in rows], level,
                       episodes=[r["episodes"] for r in rows])
@@ -90,6 +124,11 @@ def main() -> None:
     s = sub.add_parser("speed")
     s.add_argument("--labels", type=Path, default=None)
     s.add_argument("--iterations", type=int, default=4)
+    st = sub.add_parser("students")
+    st.add_argument("--env", default="RedBlueDoors-6x6")
+    st.add_argument("--iterations", type=int, default=4)
+    st.add_argument("--threads", type=int, default=2)
+    st.add_argument("--settings", nargs="+", default=list(STUDENTS))
     c = sub.add_parser("curves")
     c.add_argument("--labels", type=Path, default=None)
     c.add_argument("--steps", type=int, default=300_000)
@@ -99,7 +138,7 @@ def main() -> None:
     c.add_argument("--refresh", action="store_true", help="label new situations during training (slower)")
     c.add_argument("--out", type=Path, default=Path("runs/bench"))
     args = parser.parse_args()
-    speed(args) if args.what == "speed" else curves(args)
+    {"speed": speed, "students": students, "curves": curves}[args.what](args)
 
 
 if __name__ == "__main__":

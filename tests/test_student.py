@@ -39,6 +39,17 @@ def test_adaptive_schedule_follows_the_gap_to_the_teacher():
     assert schedules.adaptive(0.3, 0.0, 2.0) == 0.0 and schedules.adaptive(0.3, math.nan, 2.0) == 0.0
 
 
+def test_plateau_schedule_halves_lambda_when_the_kl_stops_falling():
+    p = schedules.Plateau(1.0, patience=2)
+    assert [p.update(k) for k in (1.0, 0.8, 0.6)] == [1.0, 1.0, 1.0]   # improving
+    assert [p.update(k) for k in (0.6, 0.599)] == [1.0, 0.5]           # two iterations without 1 %: halve
+    assert p.update(math.nan) == 0.5                                   # no labelled step: no news
+    assert [p.update(0.3), p.update(0.3), p.update(0.3)] == [0.5, 0.5, 0.25]
+    for _ in range(20):
+        p.update(0.3)
+    assert p.coef == 0.0 and p.update(0.01) == 0.0                     # below 1 % of lambda_0: off for good
+
+
 def test_running_return_weights_episodes():
     r = schedules.RunningReturn(episodes=20)
     r.update(1.0, 10)

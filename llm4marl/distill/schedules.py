@@ -7,12 +7,19 @@
   the teacher's own mean return, measured once by letting it act alone, and R_student the student's
   mean training return over recent episodes: the teacher's weight falls as the student's return
   reaches the teacher's, and comes back if the student falls behind again. A teacher that earns
-  nothing gets no weight. Past ``anneal_steps`` lambda is 0, as with ``linear``.
+  nothing gets no weight. Past ``anneal_steps`` lambda is 0, as with ``linear``. Measured: where
+  part of the teacher cannot be imitated (RedBlueDoors: who is nearer the red door) the student
+  never reaches its return, so lambda never falls and holds the student at what imitation gives.
+- ``plateau`` (ours): lambda halves whenever the KL to the teacher has not fallen by 1 % in 5
+  iterations -- the student has taken in what it can -- and is 0 below 1 % of ``teacher_coef``:
+  imitation first, then RL alone, at a pace each env sets by itself. Past ``anneal_steps``, 0.
 """
 
 from __future__ import annotations
 
-SCHEDULES = ("linear", "llm4teach", "adaptive")
+import math
+
+SCHEDULES = ("linear", "llm4teach", "adaptive", "plateau")
 LLM4TEACH_STEP, LLM4TEACH_FLOOR, LLM4TEACH_OFF = 0.005, 0.1, 3000
 
 
@@ -56,3 +63,34 @@ class RunningReturn:
 
     def load_state_dict(self, d: dict[str, float]) -> None:
         self.value, self.weight, self.episodes = d["value"], d["weight"], d["episodes"]
+
+
+class Plateau:
+    """The ``plateau`` schedule's state: lambda, the best KL so far, iterations since it improved."""
+
+    def __init__(self, coef0: float, patience: int = 5, factor: float = 0.5, min_improvement: float = 0.01,
+                 floor: float = 0.01) -> None:
+        self.coef0, self.coef = coef0, coef0
+        self.patience, self.factor, self.min_improvement, self.floor = patience, factor, min_improvement, floor
+        self.best, self.since = math.inf, 0
+
+    def update(self, kl: float) -> float:
+        """Fold in one iteration's KL to the teacher (NaN: no labelled step, no news); lambda next."""
+        if self.coef == 0.0 or math.isnan(kl):
+            return self.coef
+        if kl < self.best * (1.0 - self.min_improvement):
+            self.best, self.since = kl, 0
+        else:
+            self.since += 1
+            if self.since >= self.patience:
+                self.coef *= self.factor
+                self.since = 0
+                if self.coef < self.floor * self.coef0:
+                    self.coef = 0.0
+        return self.coef
+
+    def state_dict(self) -> dict[str, float]:
+        return {"coef": self.coef, "best": self.best, "since": self.since}
+
+    def load_state_dict(self, d: dict[str, float]) -> None:
+        self.coef, self.best, self.since = d["coef"], d["best"], int(d["since"])

@@ -98,6 +98,7 @@ class Trainer:
         self.hidden = self.actor.initial(config.num_envs * self.n_agents) if self.recurrent else None
         self.value_norm = RunningNorm()
         self.student_return = schedules.RunningReturn()
+        self.plateau = schedules.Plateau(config.teacher_coef)
         self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
         oracle = self.teacher is not None and self.teacher.source == "oracle"
         self.trackers = [SituationTracker(env, oracle=oracle) for env in self.envs]
@@ -160,10 +161,12 @@ class Trainer:
             return 0.0
         if cfg.schedule == "llm4teach":
             return schedules.llm4teach(self.iteration_done, cfg.teacher_coef)
+        if cfg.schedule in ("adaptive", "plateau") and self.env_steps >= cfg.anneal_steps:
+            return 0.0
         if cfg.schedule == "adaptive":
-            if self.env_steps >= cfg.anneal_steps:
-                return 0.0
             return schedules.adaptive(self.student_return.value, self.teacher_return, cfg.teacher_coef)
+        if cfg.schedule == "plateau":
+            return self.plateau.coef
         return schedules.linear(self.env_steps, cfg.teacher_coef, cfg.anneal_steps)
 
     def _teacher_alone_return(self) -> float:
@@ -249,6 +252,8 @@ class Trainer:
         mean_return = float(np.mean([r for r, *_ in episodes])) if episodes else math.nan
         if episodes:
             self.student_return.update(mean_return, len(episodes))
+        if coef > 0:
+            self.plateau.update(stats["kl_to_teacher"])
         seconds = time.perf_counter() - started
         return {
             "iteration": self.iteration_done, "env_steps": self.env_steps, "episodes": len(episodes),
@@ -346,6 +351,7 @@ class Trainer:
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "optim": self.optim.state_dict(),
             "distill_optim": self.distill_optim.state_dict(), "value_norm": self.value_norm.state_dict(),
             "student_return": self.student_return.state_dict(), "teacher_return": self.teacher_return,
+            "plateau": self.plateau.state_dict(),
             "torch_rng": torch.get_rng_state(), "iteration": self.iteration_done, "env_steps": self.env_steps,
             "actor_hidden": self.hidden,
             "config": self.config.to_json(),
@@ -368,6 +374,7 @@ class Trainer:
             self.distill_optim.load_state_dict(state["distill_optim"])
             self.student_return.load_state_dict(state["student_return"])
             self.teacher_return = state["teacher_return"]
+            self.plateau.load_state_dict(state["plateau"])
         self.value_norm.load_state_dict(state["value_norm"])
         if self.hidden is not None:
             self.hidden = state["actor_hidden"]
