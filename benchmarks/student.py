@@ -4,12 +4,15 @@
         --setting "view 5x1" "epochs=5 minibatches=1" --setting "view 15x4" "epochs=15 minibatches=4"
 
 Each ``--setting NAME "k=v k=v ..."`` is a set of ``TrainConfig`` overrides (values are JSON:
-``actor=\"map\"`` or ``actor=map``); ``--base`` holds overrides shared by all (default: the
-scripted chooser as teacher, lambda constant, so the KL is measured against a perfect teacher).
+``actor=\"map\"`` or ``actor=map``) of MAPPO's settings (the view actor, hidden 64, entropy bonus
+0.01, no distillation pass: the defaults before these measurements chose others), so a setting
+names all it changes; ``--base`` holds overrides shared by all (default: the scripted chooser as
+teacher, lambda constant, so the KL is measured against a perfect teacher).
 Runs go to ``--out`` (resumed if there), ``--jobs`` at a time, one torch thread each. Printed per
 setting (median over seeds): the KL to the teacher at the start / a third in / the end, training
 success over the first and last 20 % of the budget, env steps to 50 % and 90 % training success,
-greedy and sampled eval success on 50 fixed seeds, env-steps/s and wall-clock. ``--json`` writes
+the training return (episode-weighted) over the whole run and its last 20 %, greedy and sampled
+eval success on 50 fixed seeds, env-steps/s and wall-clock. ``--json`` writes
 it all.
 """
 
@@ -26,7 +29,8 @@ from typing import Any
 
 import numpy as np
 
-BASE = {"teacher": "oracle", "anneal_steps": 10**9, "eval_every": 10**6, "eval_episodes": 10}
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0}
+BASE = {**MAPPO, "teacher": "oracle", "anneal_steps": 10**9, "eval_every": 10**6, "eval_episodes": 10}
 
 
 def parse_overrides(text: str) -> dict[str, Any]:
@@ -58,14 +62,15 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     rows = pq.read_table(out / METRICS).to_pylist()
     x = [r["env_steps"] for r in rows]
     succ = [r["success_rate"] for r in rows]
+    ret = [r["mean_return"] for r in rows]
     eps = [r["episodes"] for r in rows]
     kl = [r["kl_to_teacher"] for r in rows]
     n = len(rows)
     fifth = max(1, n // 5)
 
-    def weighted(sl: slice) -> float:
+    def weighted(sl: slice, values: list[float] = succ) -> float:
         w = np.array(eps[sl], float)
-        s = np.nan_to_num(np.array(succ[sl], float))
+        s = np.nan_to_num(np.array(values[sl], float))
         return float((w * s).sum() / w.sum()) if w.sum() else math.nan
 
     evals = {r.mode: r.success_rate for r in evaluate_run(out, episodes=50, seed=20_000, save=False)}
@@ -73,6 +78,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
         "name": job["name"], "seed": job["seed"],
         "kl_start": kl[0], "kl_third": kl[n // 3], "kl_end": float(np.nanmean(kl[-fifth:])),
         "success_early": weighted(slice(0, fifth)), "success_late": weighted(slice(n - fifth, n)),
+        "return_mean": weighted(slice(0, n), ret), "return_late": weighted(slice(n - fifth, n), ret),
         "steps_to_50": M.steps_to(x, succ, 0.5, episodes=eps), "steps_to_90": M.steps_to(x, succ, 0.9, episodes=eps),
         "eval_greedy": evals["greedy"], "eval_sampled": evals["sampled"],
         "sps": float(np.median([r["sps"] for r in rows])), "seconds": float(sum(r["seconds"] for r in rows)),
@@ -99,7 +105,8 @@ def main() -> None:
 
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(run_one, jobs))
-    cols = ("kl_start", "kl_third", "kl_end", "success_early", "success_late", "steps_to_50", "steps_to_90",
+    cols = ("kl_start", "kl_third", "kl_end", "success_early", "success_late", "return_mean", "return_late",
+            "steps_to_50", "steps_to_90",
             "eval_greedy", "eval_sampled", "sps", "seconds")
     print(f"{args.env}, {args.steps:,} env steps, seeds {args.seeds}, base {base}")
     print(f"{'setting':<22}" + "".join(f"{c:>14}" for c in cols))

@@ -27,6 +27,9 @@ import pyarrow.parquet as pq
 from llm4marl.distill import metrics as M
 from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 
+#: MAPPO's actor settings, the defaults before the student measurements chose others (docs/results.md,
+#: "The student"); ``speed`` and ``curves`` keep them, so their figures stay comparable with earlier ones.
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0}
 TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
             "uniform": {"teacher": "uniform"}, "oracle": {"teacher": "oracle"}}
 
@@ -38,7 +41,7 @@ def speed(args: argparse.Namespace) -> None:
         if name == "labels" and args.labels is None:
             continue
         cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp / name, labels=args.labels if name == "labels" else None,
-                          refresh=False, anneal_steps=10**9, total_steps=10**9, **kw)
+                          refresh=False, anneal_steps=10**9, total_steps=10**9, **MAPPO, **kw)
         trainers[name] = Trainer(cfg)
     rates: dict[str, list[float]] = {n: [] for n in trainers}
     for _ in range(args.iterations):  # alternate, so machine noise hits every teacher alike
@@ -52,14 +55,17 @@ def speed(args: argparse.Namespace) -> None:
         print(f"  teacher {name:<8} {r:>7,.0f} env-steps/s{extra}")
 
 
-#: Student settings (TrainConfig overrides), each with the chooser as teacher and lambda held > 0.
+#: Student settings (TrainConfig overrides of MAPPO's), each with the chooser as teacher and lambda held > 0;
+#: "default" is TrainConfig's defaults, "default, lambda 0" the same after its anneal (no teacher queried).
 STUDENTS = {
-    "view 5x1": {},
-    "view 15x4": {"epochs": 15, "minibatches": 4},
-    "gru 5x1": {"actor": "gru"},
-    "gru 5x1 d10 h128": {"actor": "gru", "distill_epochs": 10, "hidden": 128},
-    "gru 15x4 h128": {"actor": "gru", "epochs": 15, "minibatches": 4, "hidden": 128},
-    "map 5x1": {"actor": "map"},
+    "view 5x1": MAPPO,
+    "view 15x4": {**MAPPO, "epochs": 15, "minibatches": 4},
+    "gru 5x1": {**MAPPO, "actor": "gru"},
+    "gru 5x1 d10 h128": {**MAPPO, "actor": "gru", "distill_epochs": 10, "hidden": 128},
+    "gru 15x4 h128": {**MAPPO, "actor": "gru", "epochs": 15, "minibatches": 4, "hidden": 128},
+    "map 5x1": {**MAPPO, "actor": "map"},
+    "default": {},
+    "default, lambda 0": {"teacher_coef": 0.0},
 }
 
 
@@ -79,9 +85,12 @@ def students(args: argparse.Namespace) -> None:
     base = float(np.median(rates["view 5x1"][1:])) if "view 5x1" in rates else math.nan
     print(f"{args.env}, 16 envs x 128 steps, teacher: the chooser, {args.threads} torch threads, "
           f"{args.iterations} iterations each alternated (first dropped)")
-    for name, values in rates.items():
-        r = float(np.median(values[1:]))
+    med = {name: float(np.median(values[1:])) for name, values in rates.items()}
+    for name, r in med.items():
         print(f"  {name:<18} {r:>7,.0f} env-steps/s   {r / base:.2f}x view 5x1")
+    if "default" in med and "default, lambda 0" in med:  # lambda > 0 for the first tenth of a default run
+        run = 1.0 / (0.1 / med["default"] + 0.9 / med["default, lambda 0"])
+        print(f"  a default run, lambda > 0 for its first 10 %: {run:,.0f} env-steps/s on average")
 
 
 def steps_to(rows: list[dict], level: float) -> float:
@@ -98,7 +107,7 @@ def curves(args: argparse.Namespace) -> None:
             if not (out / METRICS).exists():
                 cfg = TrainConfig(env="RedBlueDoors-6x6", out=out, labels=args.labels if name == "labels" else None,
                                   total_steps=args.steps, anneal_steps=args.anneal, seed=seed, refresh=args.refresh,
-                                  eval_every=10**6, **kw)
+                                  eval_every=10**6, **MAPPO, **kw)
                 train(cfg)
             rows = pq.read_table(out / METRICS).to_pylist()
             results.setdefault(name, []).append(rows)

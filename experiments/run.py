@@ -71,15 +71,26 @@ def train_and_eval(cfg_json: dict[str, Any], episodes: int) -> tuple[str, float,
     """Train (or resume, or skip when complete) one run, then evaluate it. Runs in a worker process."""
     import torch
 
-    from llm4marl.distill.train import TrainConfig
-
     torch.set_num_threads(1)  # one core per run: the pool runs as many as there are cores
-    cfg = TrainConfig.from_json(cfg_json)
+    cfg = run_config(cfg_json)
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
     with open(out.parent / f".{out.name}.lock", "w") as lock:  # tables share runs: never train one twice at once
         fcntl.flock(lock, fcntl.LOCK_EX)
         return _train_and_eval(cfg, episodes)
+
+
+def run_config(cfg_json: dict[str, Any]) -> Any:
+    """One run's TrainConfig from the table's settings: today's defaults fill what the table leaves out."""
+    from llm4marl.distill.train import TrainConfig
+
+    unknown = set(cfg_json) - set(TrainConfig.__dataclass_fields__)
+    if unknown:
+        raise SystemExit(f"unknown [train] setting(s) {', '.join(sorted(unknown))} for {cfg_json['out']}")
+    settings = {**cfg_json, "out": Path(cfg_json["out"])}
+    if settings.get("labels") is not None:
+        settings["labels"] = Path(settings["labels"])
+    return TrainConfig(**settings)
 
 
 def _train_and_eval(cfg: Any, episodes: int) -> tuple[str, float, float]:
@@ -222,6 +233,22 @@ def write_timing(path: Path, command: str, now: dict[str, float], groups: list[d
     path.write_text(json.dumps(blob, indent=2) + "\n")
 
 
+def settings_differ(cfg: Any) -> str | None:
+    """Why the run folder of ``cfg`` cannot be reused for it (it was trained with other settings; its
+    budget may grow), or None."""
+    from llm4marl.distill.config import TrainConfig
+
+    saved_path = cfg.out / "config.json"
+    if not saved_path.is_file():
+        return None
+    saved, wanted = TrainConfig.from_json(json.loads(saved_path.read_text())).to_json(), cfg.to_json()
+    differ = sorted(k for k in wanted if k not in ("out", "total_steps", "env_kwargs") and saved[k] != wanted[k])
+    if not differ:
+        return None
+    return (f"{cfg.out} was trained with other settings than this table asks for ("
+            + ", ".join(f"{k}: {saved[k]!r} there, {wanted[k]!r} here" for k in differ) + ")")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("experiment", type=Path)
@@ -262,6 +289,10 @@ def main() -> None:
                 jobs.append(("train", cfg))
         for entry in exp.get("alone", []):
             jobs.append(("alone", (env, entry, str(path), teacher_id, str(runs / env / slug(entry["label"])))))
+
+    stale = [why for kind, job in jobs if kind == "train" for why in [settings_differ(run_config(job))] if why]
+    if stale:
+        raise SystemExit("\n".join(stale) + "\nmove those runs away, or give the table its own --runs.")
 
     t = time.perf_counter()
     episodes = exp.get("eval_episodes", 100)

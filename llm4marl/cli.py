@@ -305,6 +305,9 @@ def sql(
   llm4marl train --env RedBlueDoors-6x6 --teacher oracle:0.5 --out runs/o50    (control: a teacher of known accuracy)
 
   llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
+
+  llm4marl train --env RedBlueDoors-6x6 --out runs/mlp --actor view --hidden 64 --entropy-coef 0.01 --distill-epochs 0
+  (MAPPO's own student: the defaults before the student measurements)
 """)
 @_user_errors
 def train(
@@ -317,14 +320,21 @@ def train(
     teacher: Annotated[str | None, typer.Option(
         help="labels | uniform | oracle | oracle:P (default: labels with --labels, else none).")] = None,
     teacher_coef: Annotated[float | None, typer.Option(help="lambda_0 of the KL term; 0 = plain MAPPO.")] = None,
-    anneal_steps: Annotated[int | None, typer.Option(help="Env steps over which lambda decays to 0.")] = None,
+    anneal_steps: Annotated[int | None, typer.Option(
+        help="Env steps over which lambda decays to 0 (default: a tenth of --total-steps).")] = None,
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
     actor: Annotated[str | None, typer.Option(
-        help="What the actor sees: view (local view, MLP) | map (its remembered map, CNN).")] = None,
-    schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive.")] = None,
+        help="The actor: gru (local view, MLP, GRU; default) | view (local view, MLP) | map (its remembered "
+             "map, CNN).")] = None,
+    hidden: Annotated[int | None, typer.Option(help="Hidden units of actor and critic (default 128).")] = None,
+    epochs: Annotated[int | None, typer.Option(help="PPO epochs per batch (default 5).")] = None,
+    minibatches: Annotated[int | None, typer.Option(help="PPO minibatches per epoch (default 1).")] = None,
+    entropy_coef: Annotated[float | None, typer.Option(help="Entropy bonus (default 0; MAPPO's is 0.01).")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam step size (default 5e-4).")] = None,
+    schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive | plateau.")] = None,
     distill_epochs: Annotated[int | None, typer.Option(
-        help="Extra actor-only passes of the KL term over each batch's labelled steps.")] = None,
+        help="Extra actor-only passes of the KL term over each batch's labelled steps (default 10).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
@@ -353,7 +363,8 @@ def train(
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
-             "actor": actor, "schedule": schedule, "distill_epochs": distill_epochs,
+             "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
+             "entropy_coef": entropy_coef, "lr": lr, "schedule": schedule, "distill_epochs": distill_epochs,
              "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:

@@ -2,7 +2,8 @@
 # The main job on the embedded defaults, the whole pipeline on RedBlueDoors-6x6 (about 15 minutes on
 # 2 cores): set up; collect exploratory rollouts; label every distinct situation with the embedded LLM
 # (score mode, 2 debate rounds) and look at it with DuckDB; train MAPPO distilled from those labels
-# beside plain MAPPO (lambda = 0), one core each; evaluate both; print the comparison table.
+# beside plain MAPPO (lambda = 0), one core each, with the default student (a GRU actor, lambda annealed
+# over the first tenth of the run); evaluate both; print the comparison table.
 # Rerunning it resumes (nothing is collected, asked or trained twice).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -43,7 +44,7 @@ mkdir -p "$RUNS"
 train() {  # name, extra flags...; resumes a run that was interrupted, skips one that is complete
   local name=$1; shift
   if [ -f "$RUNS/$name/checkpoint-latest.pt" ]; then set -- --resume "$RUNS/$name" --total-steps "$STEPS"
-  else set -- --env RedBlueDoors-6x6 --out "$RUNS/$name" --total-steps "$STEPS" --anneal-steps $((STEPS / 2)) "$@"; fi
+  else set -- --env RedBlueDoors-6x6 --out "$RUNS/$name" --total-steps "$STEPS" "$@"; fi
   OMP_NUM_THREADS=1 llm4marl train "$@" > "$RUNS/$name.log" 2>&1
 }
 train llm --labels "$DATA" --no-refresh &

@@ -15,7 +15,9 @@ from llm4marl.distill.report import load_run, max_return, report
 from llm4marl.distill.train import TrainConfig, train
 from llm4marl.errors import UserError
 
-TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 1, "eval_every": 1, "eval_episodes": 2}
+TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 1, "eval_every": 1, "eval_episodes": 2,
+        # MAPPO's student: with these seeds its runs finish episodes within 3 iterations (the report needs some)
+        "actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0}
 
 
 @pytest.fixture(scope="module")

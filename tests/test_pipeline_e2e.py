@@ -84,3 +84,12 @@ oracle = true
     second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
     assert "trained 0s" in second.stdout and "trained 1s" not in second.stdout
+    # the same run folders asked for with other settings: refused before anything runs, each named
+    exp.write_text(exp.read_text().replace("epochs = 1", "epochs = 2"))
+    trained = tmp_path / "runs" / "RedBlueDoors-6x6"
+    before = {p: p.stat().st_mtime_ns for p in trained.rglob("*") if p.is_file()}
+    assert len(before) > 8
+    third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert third.returncode != 0 and "Traceback" not in third.stderr
+    assert third.stderr.count("was trained with other settings") == 4 and "epochs: 1 there, 2 here" in third.stderr
+    assert {p: p.stat().st_mtime_ns for p in trained.rglob("*") if p.is_file()} == before

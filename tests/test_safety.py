@@ -277,7 +277,7 @@ def test_a_run_that_meets_no_label_says_so(tiny, tmp_path, caplog):
                       "invalid_contexts": 0})
     store.remove_part(LABELS, part.name)
     cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", labels=data, refresh=False,
-                      total_steps=2 * 64, **TINY)
+                      total_steps=2 * 64, anneal_steps=10_000, **TINY)
     with caplog.at_level(logging.WARNING, logger="llm4marl"):
         result = train(cfg)
     assert [row["label_hit_rate"] for row in result.metrics] == [0.0, 0.0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -88,7 +89,7 @@ def test_map_input_marks_the_agent_its_facing_and_what_it_sees_now():
 
 def test_every_actor_trains_evaluates_and_resumes_exactly(tmp_path: Path):
     for actor in ("view", "gru", "map"):
-        kw = {**TINY, "teacher": "oracle", "actor": actor, "distill_epochs": 2}
+        kw = {**TINY, "teacher": "oracle", "actor": actor, "distill_epochs": 2, "anneal_steps": 1000}
         full = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-full", total_steps=3 * 64, **kw))
         train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-cut", total_steps=2 * 64, **kw))
         resumed = train(TrainConfig(env="-", out=tmp_path / f"{actor}-cut", total_steps=3 * 64), resume=True)
@@ -163,3 +164,30 @@ def test_metrics_hold_the_new_columns(tmp_path: Path):
     train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", total_steps=64, teacher="oracle", **TINY))
     cols = pq.read_table(tmp_path / "r" / METRICS).column_names
     assert {"kl_after_distill", "teacher_return", "seconds"} <= set(cols)
+
+
+def test_the_defaults_are_the_measured_student(tmp_path: Path):
+    cfg = TrainConfig(env="SimpleDoorKey", out=tmp_path / "d", total_steps=300_000)
+    assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
+    assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
+    assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
+
+
+def test_a_run_saved_before_the_student_settings_loads_as_what_it_was(tmp_path: Path):
+    """config.json of a run trained before --actor and --distill-epochs existed: view, no distillation
+    pass -- not today's defaults -- for eval, report and --resume alike."""
+    run = tmp_path / "old"
+    kw = {**TINY, "teacher": "oracle", "actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0,
+          "anneal_steps": 1000}
+    train(TrainConfig(env="SimpleDoorKey", out=run, total_steps=64, **kw))
+    saved = json.loads((run / "config.json").read_text())
+    for key in ("actor", "distill_epochs", "chunk_length", "distill_minibatches", "schedule"):
+        del saved[key]
+    (run / "config.json").write_text(json.dumps(saved))
+    cfg = TrainConfig.from_json(saved)
+    assert (cfg.actor, cfg.distill_epochs) == ("view", 0)
+    resumed = train(TrainConfig(env="-", out=run, total_steps=128), resume=True)
+    assert resumed.iterations == 2 and math.isnan(resumed.metrics[-1]["kl_after_distill"])
+    assert json.loads((run / "config.json").read_text())["actor"] == "view"
+    greedy, _ = evaluate_run(run, episodes=2, seed=1, save=False)
+    assert greedy.episodes == 2

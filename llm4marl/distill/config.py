@@ -18,14 +18,15 @@ from llm4marl.pipeline.teacher import AGGREGATES
 @dataclass(frozen=True)
 class TrainConfig:
     """Every default with its source: [M] the MAPPO reference (marlbenchmark/on-policy, NOTES.md),
-    [P] our CPU pilot (NOTES.md), [L] LLM4Teach, [O] our choice."""
+    [P] our CPU pilot (NOTES.md), [L] LLM4Teach, [O] our choice, [S] chosen by the student
+    measurements (docs/results.md, "The student")."""
 
     env: str
     out: Path
     labels: Path | None = None        # a labelled dataset of the same env (stage two)
     teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
     teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
-    anneal_steps: int = 200_000       # env steps over which lambda decays to 0 [O]
+    anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
     total_steps: int = 500_000        # env steps [O]
     num_envs: int = 16                # [P]
     rollout_steps: int = 128          # per env per iteration [P]
@@ -36,16 +37,17 @@ class TrainConfig:
     gamma: float = 0.99               # [M]
     gae_lambda: float = 0.95          # [M]
     clip: float = 0.2                 # [M], value clipped too
-    entropy_coef: float = 0.01        # [M]
+    entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
+    #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
-    hidden: int = 64                  # [M]
-    actor: str = "view"               # view (local view, MLP) | gru (+ GRU) | map (remembered map, CNN) [O]
+    hidden: int = 128                 # [S] (MAPPO: 64)
+    actor: str = "gru"                # gru (local view, MLP, GRU) | view (MLP alone) | map (remembered map, CNN) [S]
     chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
-    distill_epochs: int = 0           # extra actor-only passes over the batch's labelled steps, loss lambda*KL [O]
+    distill_epochs: int = 10          # extra actor-only passes over the batch's labelled steps, loss lambda*KL [S]
     distill_minibatches: int = 4      # minibatches of each of those passes [O]
-    schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive (distill/schedules.py) [O]
+    schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau (distill/schedules.py) [O]
     seed: int = 0
     eval_every: int = 10              # iterations between greedy evaluations [O]
     eval_episodes: int = 20           # fixed seeds [O]
@@ -55,6 +57,10 @@ class TrainConfig:
     refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
+
+    def __post_init__(self) -> None:
+        if self.anneal_steps is None:  # recorded resolved in config.json, so a resumed run keeps it
+            object.__setattr__(self, "anneal_steps", self.total_steps // 10)
 
     @property
     def group(self) -> str:
@@ -79,11 +85,17 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
+        """A saved run's config (its config.json); settings it predates get the value it ran with."""
         known = {f.name for f in fields(cls)}
-        d = {k: v for k, v in d.items() if k in known}
+        d = {**_ADDED_LATER, **{k: v for k, v in d.items() if k in known}}
         d["out"] = Path(d["out"])
         d["labels"] = None if d.get("labels") is None else Path(d["labels"])
         return cls(**d)
+
+
+#: Settings a config.json written before they existed lacks, with the value such a run had (not today's
+#: default: an old run must load as what it was).
+_ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0}
 
 
 def check(config: TrainConfig) -> None:
