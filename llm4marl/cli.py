@@ -175,6 +175,9 @@ def collect(
 
   llm4marl label data/rbd --model ~/models/qwen2.5-7b-q4_k_m.gguf --rounds 3
 
+  llm4marl label data/rbd --backend openai --base-url http://127.0.0.1:8000 --concurrency 8
+                                        (a served model: `llm4marl serve`, vLLM, python -m llama_cpp.server)
+
   llm4marl label data/rbd --mode sample --samples 10 --backend openai --base-url http://127.0.0.1:8000
 
   llm4marl label data/rbd --shard 0/4        (on four machines: 0/4 .. 3/4, same dataset)
@@ -202,6 +205,7 @@ def label(
     n_ctx: Annotated[int, typer.Option(help="Context window in tokens.")] = 2048,
     threads: Annotated[int | None, typer.Option(help="llama.cpp threads (default: all cores).")] = None,
     limit: Annotated[int | None, typer.Option(help="Label at most this many contexts (the most visited).")] = None,
+    concurrency: Annotated[int, typer.Option(help="openai: contexts asked at once (servers batch them).")] = 1,
 ) -> None:
     """Ask the LLM what each agent should do in every distinct situation (stage two).
 
@@ -216,7 +220,7 @@ def label(
                          prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
                          order_average=order_average, samples=samples, temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
-                         threads=threads, limit=limit)
+                         threads=threads, limit=limit, concurrency=concurrency)
     progress = _Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),
                         TextColumn("{task.fields[calls]}"), TimeElapsedColumn(), console=err_console)
     with progress:
@@ -240,6 +244,45 @@ def label(
     for owner, n in sorted(result.elsewhere.items()):
         console.print(f"[yellow]{n} contexts were left to another label run on this store ({owner}), which had "
                       "claimed them; rerun after it ends to check nothing is missing.[/]")
+
+
+@app.command(epilog="""Examples:
+
+  llm4marl serve                                   (the embedded model on http://127.0.0.1:8000)
+
+  llm4marl serve --model ~/models/qwen2.5-7b-q4_k_m.gguf --port 8080 --threads 8
+
+  then: llm4marl label data/rbd --backend openai --base-url http://127.0.0.1:8000
+""")
+@_user_errors
+def serve(
+    model: Annotated[Path | None, typer.Option(help="A GGUF file; default: the embedded Gemma 3 270M.")] = None,
+    host: Annotated[str, typer.Option(help="Address to listen on (0.0.0.0: every interface).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port to listen on.")] = 8000,
+    n_ctx: Annotated[int, typer.Option(help="Context window in tokens.")] = 2048,
+    threads: Annotated[int | None, typer.Option(help="llama.cpp threads (default: all cores).")] = None,
+) -> None:
+    """Serve a GGUF over OpenAI-compatible HTTP (/v1/completions, /v1/models) for `label --backend openai`.
+
+    Runs the in-process backend, so options scored over HTTP get the in-process scores to the bit
+    and labels the same teacher id. Score mode sends each situation's prompts as one request; a
+    label run's --concurrency queues them here (one at a time holds the model). Stop with Ctrl-C.
+    """
+    from llm4marl.pipeline.backends import LlamaCppBackend
+    from llm4marl.pipeline.serve import make_server
+
+    backend = LlamaCppBackend(model, n_ctx=n_ctx, n_threads=threads)
+    try:
+        server = make_server(backend, host, port)
+    except OSError as e:
+        raise UserError(f"cannot listen on {host}:{port} ({e.strerror}); pick another --port.") from None
+    console.print(f"[green]serving {backend.name}[/] on http://{host}:{port}/v1 (Ctrl-C stops)")
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
 
 
 @app.command(epilog="""Examples:

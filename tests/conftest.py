@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
+from llm4marl.pipeline.backends import LlamaCppBackend, default_model_path
 from llm4marl.pipeline.collect import CollectConfig, collect
+
+
+@pytest.fixture(scope="session")
+def llm() -> LlamaCppBackend:
+    """The embedded model in this process, loaded once."""
+    return LlamaCppBackend()
 
 
 @pytest.fixture(scope="session")
@@ -36,3 +47,30 @@ def labelled(tiny: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     shutil.copytree(tiny, out)
     label(LabelConfig(data=out, rounds=1))
     return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def server():
+    """A real llama-cpp-python server with the embedded model on loopback (n_ubatch 1: the server
+    cannot be told to skip the AMX kernels that crash on these CPUs, see NOTES.md)."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "llama_cpp.server", "--model", str(default_model_path()),
+                             "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "2048", "--n_ubatch", "1",
+                             "--n_threads", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=1):
+                break
+        except OSError:
+            time.sleep(0.3)
+    yield url
+    proc.terminate()
+    proc.wait(timeout=20)

@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,16 +18,10 @@ import pytest
 from llm4marl.datasets.format import MANIFEST
 from llm4marl.datasets.store import Dataset
 from llm4marl.errors import UserError
-from llm4marl.pipeline.backends import LlamaCppBackend, default_model_path
 from llm4marl.pipeline.collect import CollectConfig, collect
 from llm4marl.pipeline.label import LabelConfig, distinct_contexts, label, teacher_distributions
 from llm4marl.pipeline.prompt import load_template, task_for
 from llm4marl.pipeline.teacher import Teacher, TeacherSpec
-
-
-@pytest.fixture(scope="session")
-def llm() -> LlamaCppBackend:
-    return LlamaCppBackend()
 
 
 def _copy(src: Path, tmp_path: Path, name: str = "d") -> Path:
@@ -187,33 +180,6 @@ def test_kill_during_label_then_resume(tmp_path, llm):
     assert {p.name for p in (data / "transcripts").glob("part-*.parquet")} <= labels
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def server():
-    """A real llama-cpp-python server with the embedded model on loopback (n_ubatch 1: the server
-    cannot be told to skip the AMX kernels that crash on these CPUs, see NOTES.md)."""
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "llama_cpp.server", "--model", str(default_model_path()),
-                             "--host", "127.0.0.1", "--port", str(port), "--n_ctx", "2048", "--n_ubatch", "1",
-                             "--n_threads", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 180
-    while time.time() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=1):
-                break
-        except OSError:
-            time.sleep(0.3)
-    yield url
-    proc.terminate()
-    proc.wait(timeout=20)
-
-
 def test_http_backend_against_a_real_server(tiny, tmp_path, server):
     data = _copy(tiny, tmp_path)
     result = label(LabelConfig(data=data, backend="openai", base_url=server, mode="sample", samples=2,
@@ -223,8 +189,6 @@ def test_http_backend_against_a_real_server(tiny, tmp_path, server):
         assert abs(sum(probs) - 1) < 1e-6
     teacher = next(iter(Dataset.open(data).manifest["teachers"].values()))
     assert teacher["model"].endswith(".gguf") and teacher["mode"] == "sample"
-    with pytest.raises(UserError, match="score mode needs the in-process backend"):
-        label(LabelConfig(data=data, backend="openai", base_url=server, mode="score"))
 
 
 def test_bad_inputs_are_clear_errors(tiny, tmp_path, llm):

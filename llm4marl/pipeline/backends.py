@@ -11,14 +11,16 @@ In-process (:class:`LlamaCppBackend`) does both things the teacher needs:
 On CPUs whose native llama.cpp build includes the AMX kernels, decoding a batch of more than one
 token segfaults (NOTES.md); the model is therefore loaded with ``use_extra_bufts = False``, which no
 keyword of ``Llama(...)`` reaches, so it is set on the parameters ``Llama`` builds. The HTTP backend
-(:class:`OpenAIBackend`) only generates: llama.cpp's server returns no prompt log-probabilities.
+(:class:`OpenAIBackend`) generates, and scores from the prompt log-probabilities a server echoes.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import http.client
 import json
+import math
 import os
 import time
 import urllib.error
@@ -202,34 +204,45 @@ class LlamaCppBackend:
     def score(self, prefix: str, continuations: Sequence[str]) -> Scores:
         """Exact log-likelihood of each continuation after ``prefix`` (see module doc)."""
         started = time.perf_counter()
-        base = self.tokenize(prefix)
         fulls = [self.tokenize(prefix + c) for c in continuations]
-        # The shared part: what every prefix+continuation tokenisation agrees on with the prefix alone
-        # (a continuation may merge with the prefix's last characters, so never trust len(base)).
-        shared = len(base)
-        for full in fulls:
-            k = 0
-            limit = min(len(base), len(full) - 1)
-            while k < limit and full[k] == base[k]:
+        # The prefix alone goes first: the shared part is what every prefix+continuation tokenisation
+        # agrees on with it (a continuation may merge with the prefix's last characters, so never
+        # trust len(tokenize(prefix))).
+        shared, logprobs, evaluated = self.prompt_logprobs([self.tokenize(prefix), *fulls])
+        sums = [float(sum(lp[shared:])) for lp in logprobs[1:]]
+        return Scores(sums, [len(f) - shared for f in fulls], shared, evaluated, time.perf_counter() - started)
+
+    def prompt_logprobs(self, prompts: Sequence[Sequence[int]]) -> tuple[int, list[list[float]], int]:
+        """The log-probability of every token of each prompt after the part all share with the
+        first (the prefix, when scoring; a lone prompt shares its first token): that part is
+        evaluated once from an empty cache, then for each prompt the cache is rolled back to it and
+        only its own tokens are decoded, in one batch. Returns (shared, per prompt a list of
+        len(prompt) values, NaN for the shared tokens, tokens decoded). Scoring and ``llm4marl
+        serve`` both go through here, so their numbers are the same to the bit."""
+        shared = len(prompts[0]) if len(prompts) > 1 else 1  # one prompt: all of it but the first token
+        for p in prompts[1:]:  # each of the others keeps at least one token of its own
+            k, limit = 0, min(shared, len(p) - 1)
+            while k < limit and p[k] == prompts[0][k]:
                 k += 1
-            shared = min(shared, k)
+            shared = k
         shared = max(shared, 1)
-        self._check_length(max(len(f) for f in fulls), "the prompt with its longest option")
-        first = self._prefill(base[:shared])
+        self._check_length(max(len(p) for p in prompts), "the prompt with its longest option")
+        first = self._prefill(list(prompts[0][:shared]))
         evaluated = shared
-        logprobs, lengths = [], []
-        for full in fulls:
-            rest = full[shared:]
-            total = _log_softmax_at(first, rest[0])
-            if len(rest) > 1:
-                self.llm._ctx.kv_cache_seq_rm(0, shared, -1)  # back to the shared prefix
-                self._decode(rest[:-1], shared, all_logits=True)
-                evaluated += len(rest) - 1
-                for j in range(1, len(rest)):
-                    total += _log_softmax_at(self._logits(j - 1), rest[j])
-            logprobs.append(total)
-            lengths.append(len(rest))
-        return Scores(logprobs, lengths, shared, evaluated, time.perf_counter() - started)
+        out = []
+        for p in prompts:
+            lp = [math.nan] * len(p)
+            rest = list(p[shared:])
+            if rest:
+                lp[shared] = _log_softmax_at(first, rest[0])
+                if len(rest) > 1:
+                    self.llm._ctx.kv_cache_seq_rm(0, shared, -1)  # back to the shared prefix
+                    self._decode(rest[:-1], shared, all_logits=True)
+                    evaluated += len(rest) - 1
+                    for j in range(1, len(rest)):
+                        lp[shared + j] = _log_softmax_at(self._logits(j - 1), rest[j])
+            out.append(lp)
+        return shared, out, evaluated
 
     def naive_score(self, prefix: str, continuation: str) -> float:
         """Reference for tests: one continuation's log-likelihood from its own evaluation from an
@@ -283,6 +296,34 @@ class LlamaCppBackend:
         return out
 
 
+class _ServerError(UserError):
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def _prompt_part(text: str, choice: dict[str, Any], url: str) -> tuple[list[str], list[float | None]]:
+    """The echoed prompt's tokens and log-probabilities: the first tokens whose strings spell
+    ``text`` (a leading BOS the server echoes, e.g. vLLM's, is skipped), without what it generated."""
+    logprobs = choice.get("logprobs") or {}
+    tokens, values = logprobs.get("tokens"), logprobs.get("token_logprobs")
+    if not tokens or values is None or len(tokens) != len(values):
+        raise UserError(f"the server at {url} returned no prompt log-probabilities (echo with logprobs): "
+                        "llama.cpp's own llama-server does not. Score mode needs vLLM, `python -m "
+                        "llama_cpp.server` or `llm4marl serve`; or label with --mode sample.")
+    for skip in (0, 1):
+        spelt = ""
+        for k in range(skip, len(tokens)):
+            spelt += tokens[k]
+            if spelt == text:
+                return list(tokens[skip:k + 1]), list(values[skip:k + 1])
+            if not text.startswith(spelt):
+                break
+    raise UserError(f"the tokens the server at {url} echoed do not spell the prompt (it starts "
+                    f"{''.join(tokens[:8])!r}); score mode over HTTP needs a server that echoes the prompt "
+                    "as sent.")
+
+
 def _sample(logits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
     if temperature <= 0:
         return int(logits.argmax())
@@ -294,46 +335,117 @@ def _sample(logits: np.ndarray, temperature: float, rng: np.random.Generator) ->
 
 
 class OpenAIBackend:
-    """An OpenAI-compatible completions server (llama.cpp's, llama-cpp-python's, vLLM): sample mode."""
+    """An OpenAI-compatible completions server: vLLM, llama-cpp-python's (``python -m
+    llama_cpp.server``), ``llm4marl serve``; llama.cpp's own ``llama-server`` for sample mode only.
 
-    can_score = False
+    Score mode asks ``/v1/completions`` to echo the prompt with ``logprobs``: the log-probability
+    of every prompt token. The prefix alone and prefix + each option are sent together (one
+    request where the server takes a list of prompts: vLLM, ``llm4marl serve``; else one request
+    each, ``concurrency`` at a time); an option's score is the sum over its tokens after the part
+    all share with the prefix, as in-process. Tokens are aligned by the token strings the server
+    echoes (their concatenation must spell the prompt), never by ``text_offset``, which vLLM
+    builds from decoded lengths. Transient failures (connection refused or reset, timeouts, 5xx)
+    are retried ``retries`` times with backoff; a 4xx is the request's fault and is not."""
+
+    can_score = True
+    LIST_OWNERS = ("vllm", "llm4marl")  # servers known to take a list of prompts in one request
 
     def __init__(self, base_url: str, model: str | None = None, timeout: float = 120.0,
-                 n_ctx: int = DEFAULT_N_CTX) -> None:
+                 n_ctx: int = DEFAULT_N_CTX, concurrency: int = 1, retries: int = 3) -> None:
         self.base_url = base_url.rstrip("/")
         if not self.base_url.endswith("/v1"):
             self.base_url += "/v1"
         self.timeout = timeout
         self.n_ctx = n_ctx
-        self.model = model or self._first_model()
+        self.retries = retries
+        self.concurrency = max(1, concurrency)
+        listed = self._models()
+        if model is None and not listed:
+            raise UserError(f"the server at {self.base_url} lists no model; pass --model-name.")
+        self.model = model or str(listed[0]["id"])
+        served = next((m for m in listed if m.get("id") == self.model), {})
+        self.lists = str(served.get("owned_by", "")) in self.LIST_OWNERS
         self.name = self.model
-        self.sha256 = hashlib.sha256(f"openai:{self.model}".encode()).hexdigest()
+        # `llm4marl serve` names its GGUF's sha256 (its scores are the in-process ones to the bit, so
+        # its labels are that teacher's); any other server: its model id stands for the weights
+        self.sha256 = (str(served["sha256"]) if served.get("owned_by") == "llm4marl" and served.get("sha256")
+                       else hashlib.sha256(f"openai:{self.model}".encode()).hexdigest())
 
     def _request(self, path: str, payload: dict[str, Any] | None = None) -> dict[str, Any]:
         url = self.base_url + path
         data = None if payload is None else json.dumps(payload).encode()
-        request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"})
-        try:
-            with urllib.request.urlopen(request, timeout=self.timeout) as response:
-                return json.loads(response.read())
-        except urllib.error.HTTPError as e:
-            raise UserError(f"the server at {url} answered {e.code}: {e.read()[:300]!r}") from None
-        except (urllib.error.URLError, TimeoutError, ConnectionError) as e:
-            raise UserError(f"cannot reach an OpenAI-compatible server at {url} ({e}); "
-                            "is it running? (--base-url)") from None
+        for attempt in range(self.retries + 1):
+            request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"})
+            try:
+                with urllib.request.urlopen(request, timeout=self.timeout) as response:
+                    return json.loads(response.read())
+            except urllib.error.HTTPError as e:
+                body = e.read()[:300]
+                if e.code < 500 or attempt == self.retries:
+                    raise _ServerError(e.code, f"the server at {url} answered {e.code}: {body!r}") from None
+            except (urllib.error.URLError, http.client.HTTPException, TimeoutError, ConnectionError) as e:
+                if attempt == self.retries:
+                    raise UserError(f"cannot reach an OpenAI-compatible server at {url} ({e}) after "
+                                    f"{self.retries + 1} tries; is it running? (--base-url)") from None
+            time.sleep(min(8.0, 0.5 * 2 ** attempt))
+        raise AssertionError("unreachable")
 
-    def _first_model(self) -> str:
-        models = self._request("/models").get("data") or []
-        if not models:
-            raise UserError(f"the server at {self.base_url} lists no model; pass --model-name.")
-        return str(models[0]["id"])
+    def _models(self) -> list[dict[str, Any]]:
+        return list(self._request("/models").get("data") or [])
 
     def count_tokens(self, text: str) -> int:
         return len(text) // 3  # the server tokenises; a conservative estimate for length checks
 
+    # -- scoring ----------------------------------------------------------------------------------
+    def _echo(self, prompts: list[str]) -> list[tuple[list[str], list[float | None]]]:
+        """Each prompt's tokens (as strings) and their log-probabilities, as the server echoes them."""
+        payload = {"model": self.model, "echo": True, "logprobs": 1, "temperature": 0.0,
+                   "max_tokens": 0 if self.lists else 1}  # llama-cpp-python reads 0 as "no limit"
+        if self.lists:
+            try:
+                choices = sorted(self._request("/completions", {**payload, "prompt": prompts})["choices"],
+                                 key=lambda c: c.get("index", 0))
+            except _ServerError as e:
+                if e.code >= 500 or e.code == 400:  # takes one prompt per request after all
+                    self.lists = False
+                    return self._echo(prompts)
+                raise
+        else:
+            ask = lambda text: self._request("/completions", {**payload, "prompt": text})["choices"][0]  # noqa: E731
+            if self.concurrency > 1:
+                from concurrent.futures import ThreadPoolExecutor
+
+                with ThreadPoolExecutor(min(self.concurrency, len(prompts))) as pool:
+                    choices = list(pool.map(ask, prompts))
+            else:
+                choices = [ask(text) for text in prompts]
+        if len(choices) != len(prompts):
+            raise UserError(f"the server at {self.base_url} answered {len(choices)} completions for "
+                            f"{len(prompts)} prompts.")
+        return [_prompt_part(text, choice, self.base_url) for text, choice in zip(prompts, choices, strict=True)]
+
     def score(self, prefix: str, continuations: Sequence[str]) -> Scores:
-        raise UserError("score mode needs the in-process backend: OpenAI-compatible servers (llama.cpp's "
-                        "included) return no prompt log-probabilities; use --mode sample with --backend openai.")
+        """Log-likelihood of each continuation after ``prefix`` from the server's prompt
+        log-probabilities (see the class doc)."""
+        started = time.perf_counter()
+        rows = self._echo([prefix, *(prefix + c for c in continuations)])
+        base = rows[0][0]
+        shared = len(base)
+        for tokens, _ in rows[1:]:  # as LlamaCppBackend.prompt_logprobs, on the echoed token strings
+            k, limit = 0, min(shared, len(tokens) - 1)
+            while k < limit and tokens[k] == base[k]:
+                k += 1
+            shared = k
+        shared = max(shared, 1)
+        sums, lengths = [], []
+        for _, values in rows[1:]:
+            own = values[shared:]
+            if any(v is None for v in own):
+                raise UserError(f"the server at {self.base_url} left a log-probability of the option out "
+                                "(an empty prefix?); score mode needs a prompt before the options.")
+            sums.append(float(sum(own)))  # type: ignore[arg-type]
+            lengths.append(len(own))
+        return Scores(sums, lengths, shared, sum(lengths), time.perf_counter() - started)
 
     def generate(self, prompt: str, max_tokens: int, temperature: float, seeds: Sequence[int],
                  stop: Sequence[str]) -> list[Generation]:

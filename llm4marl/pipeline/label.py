@@ -15,6 +15,7 @@ import functools
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,7 @@ class LabelConfig:
     n_ctx: int = DEFAULT_N_CTX
     threads: int | None = None       # llama.cpp threads (default: all cores)
     limit: int | None = None         # label at most this many contexts, the most visited first
+    concurrency: int = 1             # openai: contexts asked at once (servers batch them)
 
 
 @dataclass
@@ -97,6 +99,11 @@ def _check(config: LabelConfig) -> None:
         raise UserError(f"unknown --aggregate {config.aggregate!r}; choose last, mean or first.")
     if config.batch_contexts < 1:
         raise UserError("batch_contexts must be at least 1.")
+    if config.concurrency < 1:
+        raise UserError(f"--concurrency must be at least 1, got {config.concurrency}.")
+    if config.concurrency > 1 and config.backend != "openai":
+        raise UserError("--concurrency is for --backend openai (the in-process model answers one prompt at a "
+                        "time; use --threads for its cores, or --shard to run several processes).")
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -224,11 +231,9 @@ def label(
     spec_env = resolve(dataset.manifest["env"]["id"])
     task = task_for(spec_env.family, dataset.manifest["env"]["kwargs"])
     template = load_template(config.prompt)
-    if config.mode == "score" and config.backend == "openai":
-        raise UserError("score mode needs the in-process backend: OpenAI-compatible servers return no "
-                        "prompt log-probabilities; use --mode sample with --backend openai.")
     if backend is None and config.backend == "openai":
-        backend = OpenAIBackend(config.base_url or "", config.model_name, n_ctx=config.n_ctx)
+        backend = OpenAIBackend(config.base_url or "", config.model_name, n_ctx=config.n_ctx,
+                                concurrency=config.concurrency)
     if backend is not None:
         model, model_sha, model_path = backend.name, backend.sha256, None
     else:
@@ -257,7 +262,7 @@ def label(
         remember_stored(dataset, teacher)
         _check_prompt_lengths(teacher, contexts, todo, spec)
         run = label_contexts(dataset, teacher, [(cid, *contexts[cid]) for cid in todo],
-                             config.batch_contexts, on_progress)
+                             max(config.batch_contexts, config.concurrency), on_progress, config.concurrency)
         results, elsewhere = run.results, run.elsewhere
         labelled, invalid = len(results), sum(not r.valid for r in results)
         calls, reused = sum(len(r.calls) for r in results), sum(r.reused for r in results)
@@ -301,13 +306,14 @@ class Labelled:
 
 def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, list[str], list[tuple[str, ...]]]],
                    batch_contexts: int = 8, on_progress: Callable[[int, int, int], None] | None = None,
-                   ) -> Labelled:
+                   concurrency: int = 1) -> Labelled:
     """Label ``items`` ((context_id, texts, options)) and write them in atomic batches.
 
     Safe with any number of writers of the same teacher on one store: each batch is claimed under
     the store's lock first (contexts another live writer holds are left to it, see
     :mod:`llm4marl.datasets.claims`), and its parts are written under the lock after a last check,
-    so no (context, agent, round) of a teacher is ever stored twice."""
+    so no (context, agent, round) of a teacher is ever stored twice. With ``concurrency`` > 1 (a
+    thread-safe backend: HTTP), that many contexts of a batch are asked at once."""
     spec, tid = teacher.spec, teacher.spec.teacher_id
     texts = {cid: t for cid, t, _ in items}
     out = Labelled([])
@@ -333,10 +339,13 @@ def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, li
             if not batch_items:
                 break
             claim = claims.take(dataset, tid, [cid for cid, _, _ in batch_items])
+        pool = ThreadPoolExecutor(concurrency) if concurrency > 1 else None
         try:
             batch = []
-            for cid, ctx_texts, ctx_options in batch_items:
-                batch.append(teacher.label(cid, ctx_texts, ctx_options))
+            asked = (pool.map(lambda item: teacher.label(*item), batch_items) if pool is not None
+                     else (teacher.label(*item) for item in batch_items))
+            for result in asked:
+                batch.append(result)
                 calls += len(batch[-1].calls)
                 considered += 1
                 claim.touch()
@@ -350,6 +359,8 @@ def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, li
                     _write_batch(dataset, keep, texts, spec)
                     out.results.extend(keep)
         finally:
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)
             with dataset.locked():
                 claims.release(claim)
     if on_progress is not None:
