@@ -8,15 +8,20 @@ With the embedded model, in one process:
 - their ratio (goal <= 1.5);
 - sample mode (10 samples) per label, and the cost factor of debate (2 rounds against 1);
 - reuse: the same situations (2 rounds) labelled with every prompt asked each time it occurs
-  against each distinct prompt asked once (the default), alternately, with the calls each made.
+  against each distinct prompt asked once (the default), alternately, with the calls each made;
+- HTTP: score mode through ``llm4marl serve`` (a separate process, the same threads) against
+  in-process, per label, alternately (goal <= 1.3); ``--concurrency`` 1 against 4 on that server.
 
-    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60]
+    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http]
 """
 
 from __future__ import annotations
 
 import argparse
 import shutil
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -65,11 +70,30 @@ def raw_seconds(backend: LlamaCppBackend, data: Path) -> tuple[float, int]:
     return total, tokens
 
 
+def serve(threads: int) -> tuple[subprocess.Popen, str]:
+    """``llm4marl serve`` on the embedded model in its own process, on a free port."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cli = Path(sys.executable).with_name("llm4marl")
+    proc = subprocess.Popen([str(cli), "serve", "--port", str(port), "--threads", str(threads)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(600):
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            return proc, f"http://127.0.0.1:{port}"
+        except OSError:
+            time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("llm4marl serve did not start")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--contexts", type=int, default=12)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--reuse-contexts", type=int, default=60)
+    parser.add_argument("--no-http", action="store_true", help="skip the served-model figures")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp())
     base = tmp / "base"
@@ -81,7 +105,8 @@ def main() -> None:
         data = tmp / name
         shutil.rmtree(data, ignore_errors=True)
         shutil.copytree(base, data)
-        result = label(LabelConfig(data=data, limit=args.contexts, **kw), backend=backend)
+        result = label(LabelConfig(data=data, limit=args.contexts, **kw),
+                       backend=None if kw.get("backend") == "openai" else backend)
         n = duckdb.sql(f"select count(*) from '{data}/labels/*.parquet'").fetchall()[0][0]
         return result.seconds, n, data
 
@@ -99,6 +124,18 @@ def main() -> None:
     for _ in range(args.repeats):
         every.append(reuse_seconds(backend, base, args.reuse_contexts, reuse=False))
         reused.append(reuse_seconds(backend, base, args.reuse_contexts, reuse=True))
+    http = []
+    if not args.no_http:
+        proc, url = serve(backend.n_threads)
+        try:
+            for r in range(args.repeats):  # in-process then HTTP, alternately
+                local, n, _ = run(f"local{r}", rounds=1)
+                served, n_http, _ = run(f"http{r}", rounds=1, backend="openai", base_url=url)
+                four, n4, _ = run(f"http4-{r}", rounds=1, backend="openai", base_url=url, concurrency=4)
+                http.append((served / n_http / (local / n), local / n, served / n_http, four / n4))
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
     print(f"{args.contexts} contexts of RedBlueDoors-6x6, embedded {backend.name}, {backend.n_threads} threads")
     print(f"score mode       {min(per_label):.3f} s per (agent, round) label (every label asked: see reuse)")
     print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
@@ -110,6 +147,12 @@ def main() -> None:
     print(f"reuse            {t_every / t_reuse:.2f}x faster on {args.reuse_contexts} situations, 2 rounds: "
           f"{c_every} calls in {t_every:.0f} s asking every prompt, {c_reuse} in {t_reuse:.0f} s asking each once "
           f"(runs: {', '.join(f'{a[0]:.0f}/{b[0]:.0f} s' for a, b in zip(every, reused, strict=True))})")
+    if http:
+        best = min(http)
+        print(f"HTTP score mode  {best[2]:.3f} s per label through llm4marl serve, {best[1]:.3f} in-process: "
+              f"{best[0]:.2f}x (runs: {', '.join(f'{h[0]:.2f}' for h in http)}; goal <= 1.3)")
+        print(f"--concurrency 4  {best[3]:.3f} s per label against one server: {best[2] / best[3]:.2f}x the "
+              f"throughput of 1 (runs: {', '.join(f'{h[2] / h[3]:.2f}' for h in http)})")
 
 
 if __name__ == "__main__":

@@ -181,6 +181,10 @@ def collect(
   llm4marl label data/rbd --mode sample --samples 10 --backend openai --base-url http://127.0.0.1:8000
 
   llm4marl label data/rbd --shard 0/4        (on four machines: 0/4 .. 3/4, same dataset)
+
+  llm4marl label data/rbd --ray local --workers 2          (a Ray actor pool here: 2 models, 1 thread each)
+
+  llm4marl label data/rbd --ray auto --workers 16 --backend openai --base-url http://vllm:8000
 """)
 @_user_errors
 def label(
@@ -206,6 +210,9 @@ def label(
     threads: Annotated[int | None, typer.Option(help="llama.cpp threads (default: all cores).")] = None,
     limit: Annotated[int | None, typer.Option(help="Label at most this many contexts (the most visited).")] = None,
     concurrency: Annotated[int, typer.Option(help="openai: contexts asked at once (servers batch them).")] = 1,
+    ray: Annotated[str | None, typer.Option(
+        help="Label on Ray (pip install 'llm4marl[ray]'): local (start one here) | auto | ray://HOST:10001.")] = None,
+    workers: Annotated[int, typer.Option(help="ray: actors, each one teacher (--threads each, default 1).")] = 2,
 ) -> None:
     """Ask the LLM what each agent should do in every distinct situation (stage two).
 
@@ -220,7 +227,7 @@ def label(
                          prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
                          order_average=order_average, samples=samples, temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
-                         threads=threads, limit=limit, concurrency=concurrency)
+                         threads=threads, limit=limit, concurrency=concurrency, ray=ray, workers=workers)
     progress = _Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),
                         TextColumn("{task.fields[calls]}"), TimeElapsedColumn(), console=err_console)
     with progress:

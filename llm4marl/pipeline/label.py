@@ -71,6 +71,8 @@ class LabelConfig:
     threads: int | None = None       # llama.cpp threads (default: all cores)
     limit: int | None = None         # label at most this many contexts, the most visited first
     concurrency: int = 1             # openai: contexts asked at once (servers batch them)
+    ray: str | None = None           # label on Ray: "local" (start one here), "auto", "ray://HOST:PORT"
+    workers: int = 2                 # ray: actors, each one teacher (threads = --threads, default 1)
 
 
 @dataclass
@@ -101,6 +103,8 @@ def _check(config: LabelConfig) -> None:
         raise UserError("batch_contexts must be at least 1.")
     if config.concurrency < 1:
         raise UserError(f"--concurrency must be at least 1, got {config.concurrency}.")
+    if config.workers < 1:
+        raise UserError(f"--workers must be at least 1, got {config.workers}.")
     if config.concurrency > 1 and config.backend != "openai":
         raise UserError("--concurrency is for --backend openai (the in-process model answers one prompt at a "
                         "time; use --threads for its cores, or --shard to run several processes).")
@@ -255,7 +259,12 @@ def label(
         entry["aggregate"] = config.aggregate
     calls = labelled = invalid = reused = 0
     elsewhere: dict[str, str] = {}
-    if todo:
+    if todo and config.ray:
+        results = _label_on_ray(config, dataset, spec, template, task, model_path,
+                                [(cid, *contexts[cid]) for cid in todo], on_progress)
+        labelled, invalid = len(results), sum(not r.valid for r in results)
+        calls, reused = sum(len(r.calls) for r in results), sum(r.reused for r in results)
+    elif todo:
         if backend is None:
             backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
         teacher = Teacher(backend, template, spec, task)
@@ -269,6 +278,31 @@ def label(
     return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls, reused,
                        time.perf_counter() - started, dataset.manifest,
                        {owner: sum(o == owner for o in elsewhere.values()) for owner in set(elsewhere.values())})
+
+
+def _label_on_ray(config: LabelConfig, dataset: Dataset, spec: TeacherSpec, template: Any, task: str,
+                  model_path: Path | None, items: list, on_progress: Callable[[int, int, int], None] | None,
+                  ) -> list[ContextLabel]:
+    from llm4marl.pipeline.ray_label import label_with_ray
+
+    texts = {cid: t for cid, t, _ in items}
+    backend = {"kind": config.backend, "model_path": None if model_path is None else str(Path(model_path).resolve()),
+               "base_url": config.base_url, "model_name": config.model_name, "n_ctx": config.n_ctx,
+               "threads": config.threads or 1}
+    _remove_orphan_transcripts(dataset, spec.teacher_id)
+    return label_with_ray(dataset, spec, template, task, backend, items, config.ray or "local", config.workers,
+                          config.batch_contexts, lambda batch: _store(dataset, batch, texts, spec), on_progress)
+
+
+def _store(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec
+           ) -> list[ContextLabel]:
+    """Write what of ``batch`` no writer stored meanwhile (checked under the lock); returns it."""
+    with dataset.locked():
+        done = labelled_contexts(dataset, spec.teacher_id)
+        keep = [r for r in batch if r.context_id not in done]
+        if keep:
+            _write_batch(dataset, keep, texts, spec)
+    return keep
 
 
 def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
@@ -351,13 +385,9 @@ def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, li
                 claim.touch()
                 if on_progress is not None:
                     on_progress(considered, len(items), calls)
-            with dataset.locked():
-                done = labelled_contexts(dataset, tid)
-                keep = [r for r in batch if r.context_id not in done]
-                out.already += len(batch) - len(keep)
-                if keep:
-                    _write_batch(dataset, keep, texts, spec)
-                    out.results.extend(keep)
+            keep = _store(dataset, batch, texts, spec)
+            out.already += len(batch) - len(keep)
+            out.results.extend(keep)
         finally:
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
