@@ -10,9 +10,11 @@ With the embedded model, in one process:
 - reuse: the same situations (2 rounds) labelled with every prompt asked each time it occurs
   against each distinct prompt asked once (the default), alternately, with the calls each made;
 - HTTP: score mode through ``llm4marl serve`` (a separate process, the same threads) against
-  in-process, per label, alternately (goal <= 1.3); ``--concurrency`` 1 against 4 on that server.
+  in-process, per label, alternately (goal <= 1.3); ``--concurrency`` 1 against 4 on that server;
+- Ray: ``--ray local`` with 2 workers x 1 thread against in-process with 2 threads on the same
+  situations (throughput, goal >= 0.9), and Ray's start-up (``ray.init`` to shutdown, no work).
 
-    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http]
+    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http] [--no-ray]
 """
 
 from __future__ import annotations
@@ -94,6 +96,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--reuse-contexts", type=int, default=60)
     parser.add_argument("--no-http", action="store_true", help="skip the served-model figures")
+    parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
+    parser.add_argument("--ray-contexts", type=int, default=24, help="situations of the Ray comparison")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp())
     base = tmp / "base"
@@ -105,8 +109,9 @@ def main() -> None:
         data = tmp / name
         shutil.rmtree(data, ignore_errors=True)
         shutil.copytree(base, data)
-        result = label(LabelConfig(data=data, limit=args.contexts, **kw),
-                       backend=None if kw.get("backend") == "openai" else backend)
+        kw = {"limit": args.contexts, **kw}
+        result = label(LabelConfig(data=data, **kw),
+                       backend=None if kw.get("backend") == "openai" or kw.get("ray") else backend)
         n = duckdb.sql(f"select count(*) from '{data}/labels/*.parquet'").fetchall()[0][0]
         return result.seconds, n, data
 
@@ -129,13 +134,25 @@ def main() -> None:
         proc, url = serve(backend.n_threads)
         try:
             for r in range(args.repeats):  # in-process then HTTP, alternately
-                local, n, _ = run(f"local{r}", rounds=1)
+                local, n_local, _ = run(f"local{r}", rounds=1)
                 served, n_http, _ = run(f"http{r}", rounds=1, backend="openai", base_url=url)
                 four, n4, _ = run(f"http4-{r}", rounds=1, backend="openai", base_url=url, concurrency=4)
-                http.append((served / n_http / (local / n), local / n, served / n_http, four / n4))
+                http.append((served / n_http / (local / n_local), local / n_local, served / n_http, four / n4))
         finally:
             proc.terminate()
             proc.wait(timeout=30)
+    on_ray = []
+    if not args.no_ray:
+        import ray
+
+        t = time.perf_counter()
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ray.shutdown()
+        startup = time.perf_counter() - t
+        for r in range(args.repeats):  # in-process (2 threads) then Ray (2 x 1), alternately
+            local, n_local, _ = run(f"ray-local{r}", rounds=1, limit=args.ray_contexts)
+            distributed, n_ray, _ = run(f"ray{r}", rounds=1, limit=args.ray_contexts, ray="local", workers=2)
+            on_ray.append(((local / n_local) / (distributed / n_ray), local / n_local, distributed / n_ray))
     print(f"{args.contexts} contexts of RedBlueDoors-6x6, embedded {backend.name}, {backend.n_threads} threads")
     print(f"score mode       {min(per_label):.3f} s per (agent, round) label (every label asked: see reuse)")
     print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
@@ -153,6 +170,12 @@ def main() -> None:
               f"{best[0]:.2f}x (runs: {', '.join(f'{h[0]:.2f}' for h in http)}; goal <= 1.3)")
         print(f"--concurrency 4  {best[3]:.3f} s per label against one server: {best[2] / best[3]:.2f}x the "
               f"throughput of 1 (runs: {', '.join(f'{h[2] / h[3]:.2f}' for h in http)})")
+    if on_ray:
+        best = max(on_ray)
+        print(f"Ray 2 x 1 thread {best[2]:.3f} s per label over {args.ray_contexts} situations (start-up and model "
+              f"loads included), in-process 2 threads {best[1]:.3f}: {best[0]:.2f}x the throughput "
+              f"(runs: {', '.join(f'{x[0]:.2f}' for x in on_ray)}; goal >= 0.9)")
+        print(f"Ray start-up     {startup:.1f} s (ray.init to shutdown, local, 2 CPUs)")
 
 
 if __name__ == "__main__":
