@@ -197,3 +197,15 @@ def _wait_for_parts(data: Path, n: int) -> None:
     deadline = time.time() + 300
     while time.time() < deadline and len(list((data / "labels").glob("*.parquet"))) < n:
         time.sleep(0.05)
+
+
+def test_serve_on_a_taken_port_is_a_clear_error():
+    from typer.testing import CliRunner
+
+    from llm4marl.cli import app
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        result = CliRunner().invoke(app, ["serve", "--port", str(taken.getsockname()[1]), "--threads", "1"])
+    assert result.exit_code == 2 and "cannot listen on 127.0.0.1" in result.output and "--port" in result.output
