@@ -20,7 +20,9 @@ driver itself dies, the batches written are whole and a rerun labels the rest.
 
 from __future__ import annotations
 
+import logging
 import pickle
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -70,7 +72,7 @@ def label_with_ray(dataset: Dataset, spec: TeacherSpec, template: Template, task
     threads = backend.get("threads") or 1
     started_here = not ray.is_initialized()
     if started_here:
-        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+        kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.ERROR}
         if address == "local":
             kwargs["num_cpus"] = workers * threads
         else:
@@ -80,6 +82,7 @@ def label_with_ray(dataset: Dataset, spec: TeacherSpec, template: Template, task
         except (ConnectionError, ValueError, RuntimeError) as e:
             raise UserError(f"cannot start or join Ray at {address!r} ({e}); --ray local starts one here, "
                             "--ray auto joins this machine's cluster, --ray ray://HOST:10001 a remote one.") from None
+    logging.getLogger("ray.data").setLevel(logging.ERROR)
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.verbose_stats_logs = False
@@ -89,10 +92,13 @@ def label_with_ray(dataset: Dataset, spec: TeacherSpec, template: Template, task
     done = calls = 0
     try:
         ds = ray.data.from_items(rows, override_num_blocks=max(1, len(rows) // batch_contexts))
-        labelled = ds.map_batches(
-            LabelActor, fn_constructor_kwargs={"spec": spec, "template": template, "task": task, "backend": backend},
-            batch_size=batch_contexts, batch_format="numpy", compute=ray.data.ActorPoolStrategy(size=workers),
-            num_cpus=threads, max_restarts=3, max_task_retries=3)
+        with warnings.catch_warnings():  # restarts have no named parameter yet: Ray warns of ray_remote_args
+            warnings.simplefilter("ignore")
+            labelled = ds.map_batches(
+                LabelActor, fn_constructor_kwargs={"spec": spec, "template": template, "task": task,
+                                                   "backend": backend},
+                batch_size=batch_contexts, batch_format="numpy", compute=ray.data.ActorPoolStrategy(size=workers),
+                num_cpus=threads, max_restarts=3, max_task_retries=3)
         for batch in labelled.iter_batches(batch_size=None, batch_format="numpy"):
             results = [pickle.loads(b) for b in batch["label"]]
             stored.extend(write(results))
