@@ -256,6 +256,8 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=None, help="default: runs/<name>")
     parser.add_argument("--results", type=Path, default=None, help="default: docs/results/<name>")
     parser.add_argument("--envs", nargs="+", default=None, help="only these of the file's envs (a partial table)")
+    parser.add_argument("--methods", nargs="+", default=None,
+                        help="only the [[method]]s with these labels (a partial table; give it its own --results)")
     args = parser.parse_args()
     exp = tomllib.loads(args.experiment.read_text())
     if args.envs:
@@ -263,6 +265,12 @@ def main() -> None:
         if unknown:
             parser.error(f"{', '.join(sorted(unknown))} not in {args.experiment}: it has {', '.join(exp['envs'])}")
         exp["envs"] = args.envs
+    if args.methods:
+        labels = [m["label"] for m in exp.get("method", [])]
+        unknown = set(args.methods) - set(labels)
+        if unknown:
+            parser.error(f"{', '.join(sorted(unknown))} not in {args.experiment}: it has {', '.join(labels)}")
+        exp["method"] = [m for m in exp["method"] if m["label"] in args.methods]
     name = exp["name"]
     runs = args.runs or ROOT / "runs" / exp.get("runs", name)  # experiments may share runs (quality, marl)
     results = args.results or ROOT / "docs" / "results" / name
