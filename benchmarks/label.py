@@ -5,7 +5,8 @@ With the embedded model, in one process:
 - score mode, 1 round: seconds per (agent, round) label through ``llm4marl.pipeline.label``;
 - raw: llama.cpp evaluating the same tokens (each label's prompt followed by its options' tokens,
   decoded from an empty cache in full batches), measured right after on the same prompts;
-- their ratio (goal <= 1.5);
+- their ratio (goal <= 1.5), and the same with ``--batch-options`` (a prompt's options decoded
+  side by side in one batch; goal <= 1.2), with how often its choice is the rollback's;
 - sample mode (10 samples) per label, and the cost factor of debate (2 rounds against 1);
 - reuse: the same situations (2 rounds) labelled with every prompt asked each time it occurs
   against each distinct prompt asked once (the default), alternately, with the calls each made;
@@ -115,13 +116,20 @@ def main() -> None:
         n = duckdb.sql(f"select count(*) from '{data}/labels/*.parquet'").fetchall()[0][0]
         return result.seconds, n, data
 
-    ratios, per_label, raw_per_label = [], [], []
-    for r in range(args.repeats):  # ours then raw, alternately: machine noise hits both alike
+    ratios, per_label, raw_per_label, side_ratios = [], [], [], []
+    for r in range(args.repeats):  # ours, raw, side by side, alternately: machine noise hits them alike
         ours, n, data = run(f"score{r}", rounds=1)
         raw, tokens = raw_seconds(backend, data)
+        side, n_side, side_data = run(f"side{r}", rounds=1, batch_options=True)
         ratios.append(ours / raw)
         per_label.append(ours / n)
         raw_per_label.append(raw / n)
+        side_ratios.append(side / n_side / (raw / n))
+    pairs = duckdb.sql(f"""select a.choice = b.choice, a.probs, b.probs
+                           from '{data}/labels/*.parquet' a join '{side_data}/labels/*.parquet' b
+                           using (context_id, agent, round)""").fetchall()
+    same = sum(p[0] for p in pairs) / len(pairs)
+    p_diff = max(abs(x - y) for _, a, b in pairs for x, y in zip(a, b, strict=True))
     two, n2, _ = run("debate", rounds=2)
     one, n1, _ = run("single", rounds=1)
     sample, ns, _ = run("sample", rounds=1, mode="sample", samples=10)
@@ -157,6 +165,8 @@ def main() -> None:
     print(f"score mode       {min(per_label):.3f} s per (agent, round) label (every label asked: see reuse)")
     print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
     print(f"ratio            {min(ratios):.2f}  (runs: {', '.join(f'{x:.2f}' for x in ratios)}; goal <= 1.5)")
+    print(f"batch options    {min(side_ratios):.2f}x raw (runs: {', '.join(f'{x:.2f}' for x in side_ratios)}; "
+          f"goal <= 1.2); its choice is the rollback's on {same:.0%} of labels, probabilities within {p_diff:.3f}")
     print(f"sample mode      {sample / ns:.3f} s per label (10 samples)")
     print(f"debate           {two / one:.2f}x the time of one round for the same contexts "
           f"({n2 / n1:.0f}x the labels)")

@@ -201,6 +201,10 @@ def label(
     length_norm: Annotated[bool, typer.Option("--length-norm/--no-length-norm",
                                               help="score: per-token likelihood.")] = True,
     order_average: Annotated[int, typer.Option(help="score: rotations of listed options averaged.")] = 1,
+    batch_options: Annotated[bool, typer.Option(
+        "--batch-options/--no-batch-options",
+        help="score: decode a prompt's options side by side in one batch (faster; scores differ by "
+             "llama.cpp's batching noise, so it is a teacher of its own).")] = False,
     samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
     temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,
     max_retries: Annotated[int, typer.Option(help="sample: extra asks after an invalid reply.")] = 3,
@@ -225,7 +229,8 @@ def label(
 
     config = LabelConfig(data=data, model=model, backend=backend, base_url=base_url, model_name=model_name,
                          prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
-                         order_average=order_average, samples=samples, temperature=temperature,
+                         order_average=order_average, batch_options=batch_options, samples=samples,
+                         temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
                          threads=threads, limit=limit, concurrency=concurrency, ray=ray, workers=workers)
     progress = _Progress(TextColumn("[bold]label[/]"), BarColumn(), MofNCompleteColumn(), TextColumn("contexts"),

@@ -57,6 +57,20 @@ def test_scores_over_http_are_the_in_process_scores(llm, served):
     over_http = http.score(prompt, [o + "}" for o in OPTIONS])
     local = llm.score(prompt, [o + "}" for o in OPTIONS])
     assert over_http.logprobs == local.logprobs and over_http.lengths == local.lengths  # to the bit
+    side = http.score(prompt, [o + "}" for o in OPTIONS], batch_options=True)
+    assert side.logprobs == llm.score(prompt, [o + "}" for o in OPTIONS], batch_options=True).logprobs
+    assert side.logprobs != local.logprobs  # it asked for the side-by-side decoding
+
+
+def test_batch_options_a_label_run_on_its_own_teacher(tiny, tmp_path, llm, served):
+    here, there = tmp_path / "here", tmp_path / "there"
+    shutil.copytree(tiny, here)
+    shutil.copytree(tiny, there)
+    a = label(LabelConfig(data=here, rounds=1, limit=3, batch_options=True), backend=llm)
+    b = label(LabelConfig(data=there, rounds=1, limit=3, batch_options=True, backend="openai", base_url=served))
+    plain = label(LabelConfig(data=here, rounds=1, limit=3), backend=llm)
+    assert a.teacher_id == b.teacher_id != plain.teacher_id and plain.contexts_labelled == 3
+    assert sorted(r for r in _labels(here) if r[-1] == a.teacher_id) == _labels(there)
 
 
 def test_a_label_run_over_http_is_the_in_process_teacher(tiny, tmp_path, llm, served):
@@ -139,6 +153,8 @@ def test_alignment_and_retries(stub):
     scores = http.score("ab: {", ["x}", "yzw}"])
     assert scores.logprobs == [-2.0, -4.0] and scores.lengths == [2, 4]  # the generated "!" is not counted
     assert len(state.seen) == 2 + 3 and all(b["echo"] and b["max_tokens"] == 1 for b in state.seen)
+    with pytest.raises(UserError, match=r"--batch-options is a setting of in-process llama\.cpp"):
+        http.score("ab: {", ["x}"], batch_options=True)  # another server batches as it likes
 
 
 def test_a_server_without_prompt_logprobs_is_a_clear_error(stub):

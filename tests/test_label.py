@@ -48,6 +48,31 @@ def test_score_equals_a_naive_evaluation(llm):
     assert again.logprobs == scores.logprobs  # nothing depends on what was evaluated before
 
 
+def test_batch_options_scores_side_by_side(llm, monkeypatch):
+    """--batch-options decodes the options as sequences of one batch: the same tokens evaluated,
+    llama.cpp's batching noise apart the same scores, reproducible whatever was evaluated before;
+    and the rollback's scores are unchanged by the multi-sequence context it needs."""
+    import llm4marl.pipeline.backends as backends
+
+    template = load_template("kshot")
+    options = ("explore", "go to red door", "open red door", "pick up blue key", "drop red key", "wait")
+    prompt = template.render(task_for("redbluedoors", {}), "You are agent 1. Agent 1 sees a closed red door and "
+                             "agent 2, and holds nothing.", 0, options)
+    conts = [o + "}" for o in options]
+    rollback = llm.score(prompt, conts)
+    side = llm.score(prompt, conts, batch_options=True)
+    assert side.evaluated_tokens == rollback.evaluated_tokens and side.lengths == rollback.lengths
+    assert np.max(np.abs(np.array(side.logprobs) - np.array(rollback.logprobs))) < 0.3
+    assert np.argmax(side.logprobs) == np.argmax(rollback.logprobs)
+    llm.score(prompt[:-40], conts[:2], batch_options=True)  # something else in the cache
+    assert llm.score(prompt, conts, batch_options=True).logprobs == side.logprobs
+    assert llm.score(prompt, conts).logprobs == rollback.logprobs
+    monkeypatch.setattr(backends, "MAX_SEQUENCES", 3)  # two options per batch: three batches
+    grouped = llm.score(prompt, conts, batch_options=True)
+    assert grouped.evaluated_tokens == rollback.evaluated_tokens
+    assert np.max(np.abs(np.array(grouped.logprobs) - np.array(rollback.logprobs))) < 0.3
+
+
 def test_label_a_small_dataset(tiny, tmp_path, llm):
     data = _copy(tiny, tmp_path)
     result = label(LabelConfig(data=data, rounds=2), backend=llm)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -69,9 +72,22 @@ def test_teacher_id_changes_with_every_setting():
     base = TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64)
     ids = {base.teacher_id, TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, rounds=1).teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "c" * 64).teacher_id,
-           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id}
-    assert len(ids) == 4 and all(len(i) == 12 for i in ids)
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, batch_options=True).teacher_id}
+    assert len(ids) == 5 and all(len(i) == 12 for i in ids)
     assert call_seed(0, "ab", 0, 1, 2) == call_seed(0, "ab", 0, 1, 2) != call_seed(0, "ab", 1, 1, 2)
+
+
+def test_teacher_ids_of_shared_datasets_stay_valid():
+    """A setting added to TeacherSpec must not change the id of labels made before it existed: the
+    published datasets' manifests rebuild their own ids."""
+    root = Path(__file__).resolve().parents[1] / "docs" / "results" / "datasets"
+    manifests = sorted(root.glob("*/*/manifest.json"))
+    assert manifests
+    keys = set(TeacherSpec.__dataclass_fields__)
+    for path in manifests:
+        for tid, entry in json.loads(path.read_text())["teachers"].items():
+            assert TeacherSpec(**{k: v for k, v in entry.items() if k in keys}).teacher_id == tid, path
 
 
 def test_agreement_on_a_hand_made_case():

@@ -4,7 +4,11 @@ In-process (:class:`LlamaCppBackend`) does both things the teacher needs:
 
 - ``score(prefix, continuations)``: the exact log-likelihood of each continuation after a shared
   prefix. The prefix is evaluated once; for each continuation the KV cache is rolled back to the
-  prefix and only its own tokens are decoded, in one batch, with logits for every position.
+  prefix and only its own tokens are decoded, in one batch, with logits for every position. With
+  ``batch_options`` every continuation is instead its own sequence over the prefix's cache cells
+  and all of them are decoded in one batch (one decode instead of one per option: faster, and a
+  different batch shape, so scores differ from the rollback's by llama.cpp's batching noise, ~0.03
+  nats median here: a teacher setting of its own).
 - ``generate(prompt, ...)``: sampled or greedy replies, one per seed; the prompt is evaluated once
   and every reply is sampled from there with its own seeded generator.
 
@@ -37,6 +41,7 @@ from llm4marl.errors import UserError
 
 GGUF_MAGIC = b"GGUF"
 DEFAULT_N_CTX = 2048
+MAX_SEQUENCES = 64  # batch_options: options decoded side by side at most (more go in further batches)
 
 
 @dataclass(frozen=True)
@@ -65,7 +70,7 @@ class Backend(Protocol):
 
     def count_tokens(self, text: str) -> int: ...
 
-    def score(self, prefix: str, continuations: Sequence[str]) -> Scores: ...
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores: ...
 
     def generate(self, prompt: str, max_tokens: int, temperature: float, seeds: Sequence[int],
                  stop: Sequence[str]) -> list[Generation]: ...
@@ -156,6 +161,7 @@ class LlamaCppBackend:
         self.n_vocab = self.llm.n_vocab()
         self._llama_cpp = llama_cpp
         self._batch = LlamaBatch(n_tokens=self.n_batch, embd=0, n_seq_max=1, verbose=False)
+        self._sequences = False  # the context holds one sequence until batch_options first asks for more
 
     # -- tokens -----------------------------------------------------------------------------------
     def tokenize(self, text: str) -> list[int]:
@@ -165,6 +171,22 @@ class LlamaCppBackend:
         return len(self.tokenize(text))
 
     # -- low-level decoding -----------------------------------------------------------------------
+    def _allow_sequences(self) -> None:
+        """Replace the context by one with room for MAX_SEQUENCES sequences in a unified cache (Llama
+        builds one sequence's). Single-sequence decoding on it gives the same logits to the bit
+        (tested); it is made only when batch_options asks, as Gemma's sliding-window layers then
+        keep a full-size cache."""
+        if self._sequences:
+            return
+        from llama_cpp._internals import LlamaContext
+
+        params = self.llm.context_params
+        params.n_seq_max = MAX_SEQUENCES
+        params.kv_unified = True
+        old, self.llm._ctx = self.llm._ctx, LlamaContext(model=self.llm._model, params=params, verbose=False)
+        old.close()
+        self._sequences = True
+
     def _decode(self, tokens: Sequence[int], start: int, all_logits: bool) -> None:
         """Decode ``tokens`` at positions ``start...`` (in batches of n_batch); logits for every
         token if ``all_logits``, else for the last one only."""
@@ -201,24 +223,26 @@ class LlamaCppBackend:
         self._decode(tokens, 0, all_logits=False)
         return self._logits(-1).copy()
 
-    def score(self, prefix: str, continuations: Sequence[str]) -> Scores:
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores:
         """Exact log-likelihood of each continuation after ``prefix`` (see module doc)."""
         started = time.perf_counter()
         fulls = [self.tokenize(prefix + c) for c in continuations]
         # The prefix alone goes first: the shared part is what every prefix+continuation tokenisation
         # agrees on with it (a continuation may merge with the prefix's last characters, so never
         # trust len(tokenize(prefix))).
-        shared, logprobs, evaluated = self.prompt_logprobs([self.tokenize(prefix), *fulls])
+        shared, logprobs, evaluated = self.prompt_logprobs([self.tokenize(prefix), *fulls], batch_options)
         sums = [float(sum(lp[shared:])) for lp in logprobs[1:]]
         return Scores(sums, [len(f) - shared for f in fulls], shared, evaluated, time.perf_counter() - started)
 
-    def prompt_logprobs(self, prompts: Sequence[Sequence[int]]) -> tuple[int, list[list[float]], int]:
+    def prompt_logprobs(self, prompts: Sequence[Sequence[int]], batch_options: bool = False
+                        ) -> tuple[int, list[list[float]], int]:
         """The log-probability of every token of each prompt after the part all share with the
         first (the prefix, when scoring; a lone prompt shares its first token): that part is
         evaluated once from an empty cache, then for each prompt the cache is rolled back to it and
-        only its own tokens are decoded, in one batch. Returns (shared, per prompt a list of
-        len(prompt) values, NaN for the shared tokens, tokens decoded). Scoring and ``llm4marl
-        serve`` both go through here, so their numbers are the same to the bit."""
+        only its own tokens are decoded, in one batch (``batch_options``: every prompt's own tokens
+        as its own sequence over the shared cells, all in one batch). Returns (shared, per prompt a
+        list of len(prompt) values, NaN for the shared tokens, tokens decoded). Scoring and
+        ``llm4marl serve`` both go through here, so their numbers are the same to the bit."""
         shared = len(prompts[0]) if len(prompts) > 1 else 1  # one prompt: all of it but the first token
         for p in prompts[1:]:  # each of the others keeps at least one token of its own
             k, limit = 0, min(shared, len(p) - 1)
@@ -227,7 +251,11 @@ class LlamaCppBackend:
             shared = k
         shared = max(shared, 1)
         self._check_length(max(len(p) for p in prompts), "the prompt with its longest option")
+        if batch_options:
+            self._allow_sequences()
         first = self._prefill(list(prompts[0][:shared]))
+        if batch_options:
+            return self._side_by_side(prompts, shared, first)
         evaluated = shared
         out = []
         for p in prompts:
@@ -242,6 +270,53 @@ class LlamaCppBackend:
                     for j in range(1, len(rest)):
                         lp[shared + j] = _log_softmax_at(self._logits(j - 1), rest[j])
             out.append(lp)
+        return shared, out, evaluated
+
+    def _side_by_side(self, prompts: Sequence[Sequence[int]], shared: int, first: np.ndarray
+                      ) -> tuple[int, list[list[float]], int]:
+        """prompt_logprobs' batch_options path, the shared part in the cache as sequence 0: each
+        prompt's own tokens but its last are sequence s (a copy of 0's cells, then its own), and
+        as many sequences as fit (MAX_SEQUENCES - 1, n_batch tokens) are decoded in one batch. How
+        prompts group into batches depends on the prompts alone, so a label depends on its prompt
+        only, as with the rollback."""
+        out = [[math.nan] * len(p) for p in prompts]
+        todo = []
+        for i, p in enumerate(prompts):
+            if len(p) > shared:
+                out[i][shared] = _log_softmax_at(first, p[shared])
+                if len(p) - shared > 1:
+                    todo.append(i)
+        evaluated = shared
+        ctx, batch = self.llm._ctx, self._batch.batch
+        while todo:
+            group, n = [], 0
+            while todo and len(group) < MAX_SEQUENCES - 1 and n + len(prompts[todo[0]]) - shared - 1 <= self.n_batch:
+                n += len(prompts[todo[0]]) - shared - 1
+                group.append(todo.pop(0))
+            if not group:
+                raise UserError(f"an option is longer than the batch of {self.n_batch} tokens; score it "
+                                "without --batch-options.")
+            ctx.kv_cache_seq_rm(-1, shared, -1)  # the last group's own tokens, every sequence
+            at = 0
+            for s, i in enumerate(group, 1):
+                ctx.kv_cache_seq_rm(s, 0, -1)
+                ctx.kv_cache_seq_cp(0, s, 0, shared)
+                for j, tok in enumerate(prompts[i][shared:-1]):
+                    batch.token[at] = tok
+                    batch.pos[at] = shared + j
+                    batch.seq_id[at][0] = s
+                    batch.n_seq_id[at] = 1
+                    batch.logits[at] = True
+                    at += 1
+            batch.n_tokens = at
+            ctx.decode(self._batch)
+            evaluated += at
+            at = 0
+            for i in group:
+                p = prompts[i]
+                for j in range(shared + 1, len(p)):
+                    out[i][j] = _log_softmax_at(self._logits(at), p[j])
+                    at += 1
         return shared, out, evaluated
 
     def naive_score(self, prefix: str, continuation: str) -> float:
@@ -365,6 +440,7 @@ class OpenAIBackend:
         self.model = model or str(listed[0]["id"])
         served = next((m for m in listed if m.get("id") == self.model), {})
         self.lists = str(served.get("owned_by", "")) in self.LIST_OWNERS
+        self.ours = served.get("owned_by") == "llm4marl"
         self.name = self.model
         # `llm4marl serve` names its GGUF's sha256 (its scores are the in-process ones to the bit, so
         # its labels are that teacher's); any other server: its model id stands for the weights
@@ -397,16 +473,22 @@ class OpenAIBackend:
         return len(text) // 3  # the server tokenises; a conservative estimate for length checks
 
     # -- scoring ----------------------------------------------------------------------------------
-    def _echo(self, prompts: list[str]) -> list[tuple[list[str], list[float | None]]]:
+    def _echo(self, prompts: list[str], batch_options: bool = False) -> list[tuple[list[str], list[float | None]]]:
         """Each prompt's tokens (as strings) and their log-probabilities, as the server echoes them."""
-        payload = {"model": self.model, "echo": True, "logprobs": 1, "temperature": 0.0,
-                   "max_tokens": 0 if self.lists else 1}  # llama-cpp-python reads 0 as "no limit"
+        payload: dict[str, Any] = {"model": self.model, "echo": True, "logprobs": 1, "temperature": 0.0,
+                                   "max_tokens": 0 if self.lists else 1}  # llama-cpp-python reads 0 as "no limit"
+        if batch_options:
+            if not self.ours:
+                raise UserError(f"--batch-options is a setting of in-process llama.cpp and of `llm4marl serve`; "
+                                f"the server at {self.base_url} ({self.model}) batches as it likes: label "
+                                "without it.")
+            payload["llm4marl_batch_options"] = True
         if self.lists:
             try:
                 choices = sorted(self._request("/completions", {**payload, "prompt": prompts})["choices"],
                                  key=lambda c: c.get("index", 0))
             except _ServerError as e:
-                if e.code >= 500 or e.code == 400:  # takes one prompt per request after all
+                if (e.code >= 500 or e.code == 400) and not self.ours:  # takes one prompt per request after all
                     self.lists = False
                     return self._echo(prompts)
                 raise
@@ -424,11 +506,11 @@ class OpenAIBackend:
                             f"{len(prompts)} prompts.")
         return [_prompt_part(text, choice, self.base_url) for text, choice in zip(prompts, choices, strict=True)]
 
-    def score(self, prefix: str, continuations: Sequence[str]) -> Scores:
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores:
         """Log-likelihood of each continuation after ``prefix`` from the server's prompt
         log-probabilities (see the class doc)."""
         started = time.perf_counter()
-        rows = self._echo([prefix, *(prefix + c for c in continuations)])
+        rows = self._echo([prefix, *(prefix + c for c in continuations)], batch_options)
         base = rows[0][0]
         shared = len(base)
         for tokens, _ in rows[1:]:  # as LlamaCppBackend.prompt_logprobs, on the echoed token strings

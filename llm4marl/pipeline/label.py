@@ -60,6 +60,7 @@ class LabelConfig:
     aggregate: str = "last"          # the teacher training reads: last round | mean over rounds
     length_norm: bool = True         # per-token likelihood: the best elicitation measured (README)
     order_average: int = 1
+    batch_options: bool = False      # score: decode a prompt's options side by side (faster; own numerics)
     samples: int = 10
     temperature: float = 1.0
     max_retries: int = 3
@@ -191,7 +192,7 @@ def make_spec(config: LabelConfig, template: Template, model: str, model_sha256:
                        prompt_sha256=template.sha256, mode=config.mode, rounds=config.rounds,
                        length_norm=config.length_norm, order_average=config.order_average,
                        samples=config.samples, temperature=config.temperature, max_retries=config.max_retries,
-                       max_tokens=config.max_tokens, seed=config.seed)
+                       max_tokens=config.max_tokens, seed=config.seed, batch_options=config.batch_options)
     spec.check()
     return spec
 

@@ -15,8 +15,10 @@ What it speaks (what :class:`~llm4marl.pipeline.backends.OpenAIBackend` and vLLM
   ``logprobs`` (``max_tokens`` 0): the log-probability of every prompt token. A list's prompts are
   evaluated as one scoring call: the part all share with the first prompt once, then each one's own
   tokens; the shared tokens' log-probabilities are ``null`` (the first token's always is, as in the
-  OpenAI API). Without ``echo``: sampled completions (``temperature``, ``seed``, ``stop``,
-  ``max_tokens``); ``top_logprobs`` are not returned.
+  OpenAI API); ``"llm4marl_batch_options": true`` decodes each prompt's own tokens side by side
+  in one batch, as ``label --batch-options`` does in-process. Without ``echo``: sampled
+  completions (``temperature``, ``seed``, ``stop``, ``max_tokens``); ``top_logprobs`` are not
+  returned.
 
 One request at a time holds the model (the backend is not thread-safe); others wait their turn.
 """
@@ -62,17 +64,19 @@ class CompletionServer:
             if body.get("echo"):
                 if max_tokens != 0:
                     raise _BadRequest("echo is served with max_tokens 0 only (prompt log-probabilities)")
-                choices, n_prompt = self._echo(prompts, body.get("logprobs") is not None)
+                choices, n_prompt = self._echo(prompts, body.get("logprobs") is not None,
+                                               bool(body.get("llm4marl_batch_options")))
                 usage = {"prompt_tokens": n_prompt, "completion_tokens": 0, "total_tokens": n_prompt}
             else:
                 choices, usage = self._generate(prompts, body, max_tokens)
         return {"id": f"cmpl-{uuid.uuid4().hex}", "object": "text_completion", "created": int(time.time()),
                 "model": self.backend.name, "choices": choices, "usage": usage}
 
-    def _echo(self, prompts: list[str], with_logprobs: bool) -> tuple[list[dict[str, Any]], int]:
+    def _echo(self, prompts: list[str], with_logprobs: bool, batch_options: bool
+              ) -> tuple[list[dict[str, Any]], int]:
         b = self.backend
         ids = [b.tokenize(p) for p in prompts]
-        _, values, _ = b.prompt_logprobs(ids)
+        _, values, _ = b.prompt_logprobs(ids, batch_options)
         choices = []
         for i, (text, toks, lp) in enumerate(zip(prompts, ids, values, strict=True)):
             pieces = _pieces(b, toks[1:])  # the BOS is not echoed

@@ -58,10 +58,14 @@ class TeacherSpec:
     max_retries: int = 3         # sample: extra asks after an invalid reply, per sample
     max_tokens: int = 16         # sample: tokens per reply after the prompt (plus reasoning)
     seed: int = 0
+    batch_options: bool = False  # score: a prompt's options decoded side by side (LlamaCppBackend)
 
     @property
     def teacher_id(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        fields = asdict(self)
+        if not self.batch_options:  # settings added later hash only when set: older ids stay valid
+            del fields["batch_options"]
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -72,6 +76,8 @@ class TeacherSpec:
             raise UserError("--samples must be at least 1 and --max-retries at least 0.")
         if self.order_average < 1:
             raise UserError("--order-average must be at least 1.")
+        if self.batch_options and self.mode != "score":
+            raise UserError("--batch-options is a setting of score mode; drop it with --mode sample.")
 
 
 @dataclass
@@ -172,7 +178,7 @@ class Teacher:
                 reasoning, n_reason, seconds = gen.text, gen.completion_tokens, gen.seconds
                 prompt += reasoning + template.answer_cue if gen.stopped else \
                     reasoning.rstrip() + "\n" + template.answer_line.replace("$agent", str(agent + 1))
-            scores = self.backend.score(prompt, [o + CLOSE for o in order])
+            scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=spec.batch_options)
             values = np.asarray(scores.logprobs, dtype=np.float64)
             if spec.length_norm:
                 values = values / np.asarray(scores.lengths, dtype=np.float64)
