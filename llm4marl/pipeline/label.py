@@ -40,7 +40,17 @@ from llm4marl.pipeline.backends import (
     file_sha256,
 )
 from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for
-from llm4marl.pipeline.teacher import AGGREGATES, ContextLabel, Teacher, TeacherSpec, aggregate, spec_dict
+from llm4marl.pipeline.teacher import (
+    AGGREGATES,
+    AnswerKey,
+    Ask,
+    ContextLabel,
+    Teacher,
+    TeacherSpec,
+    aggregate,
+    answer_key,
+    spec_dict,
+)
 
 BACKENDS = ("llama", "openai")
 
@@ -292,7 +302,8 @@ def _label_on_ray(config: LabelConfig, dataset: Dataset, spec: TeacherSpec, temp
                "threads": config.threads or 1}
     _remove_orphan_transcripts(dataset, spec.teacher_id)
     return label_with_ray(dataset, spec, template, task, backend, items, config.ray or "local", config.workers,
-                          config.batch_contexts, lambda batch: _store(dataset, batch, texts, spec), on_progress)
+                          config.batch_contexts, lambda batch: _store(dataset, batch, texts, spec),
+                          stored_answers(dataset, spec), on_progress)
 
 
 def _store(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec
@@ -309,9 +320,16 @@ def _store(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[st
 def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
     """Prime a score-mode teacher with every answer its labels in ``dataset`` hold (a resumed or
     extended run, a refresh during training asks no prompt twice). Returns how many."""
-    if teacher.spec.mode != "score":
-        return 0
-    tid = teacher.spec.teacher_id
+    answers = stored_answers(dataset, teacher.spec)
+    teacher._answers.update(answers)
+    return len(answers)
+
+
+def stored_answers(dataset: Dataset, spec: TeacherSpec) -> dict[AnswerKey, list[float]]:
+    """Score mode: the answer of every prompt the teacher's labels in ``dataset`` hold, by its key."""
+    if spec.mode != "score":
+        return {}
+    tid = spec.teacher_id
     rows: dict[str, list[dict]] = {}
     for path in dataset.part_paths(LABELS):
         m = LABEL_PART_RE.match(path.name)
@@ -319,15 +337,15 @@ def remember_stored(dataset: Dataset, teacher: Teacher) -> int:
             for row in pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs", "choice",
                                                     "text"]).to_pylist():
                 rows.setdefault(row["context_id"], []).append(row)
-    n = 0
-    for context in rows.values():
+    answers = {}
+    for cid, context in rows.items():
         choices = {(r["round"], r["agent"]): r["choice"] for r in context}
         for r in context:
             previous = {a: c for (round_, a), c in choices.items() if round_ == r["round"] - 1}
             debate = debate_lines(previous, r["agent"]) if r["round"] > 1 else ""
-            teacher.remember(r["agent"], r["text"], tuple(r["options"]), debate, r["probs"])
-            n += 1
-    return n
+            ask = Ask(cid, r["agent"], r["round"], r["text"], tuple(r["options"]), debate)
+            answers[answer_key(spec, ask)] = list(r["probs"])
+    return answers
 
 
 @dataclass

@@ -1,21 +1,26 @@
 """``llm4marl label DATA --ray ADDRESS``: the situations not yet labelled, labelled by a Ray actor pool.
 
-The distinct situations still to label become a Ray dataset, one row each; an actor pool
-(``map_batches`` with ``compute=ActorPoolStrategy(size=workers)``) labels them, each actor holding
-one teacher: the in-process GGUF (loaded once per actor) or an HTTP client of a served model.
+The situations still to label are taken in waves (``batch_contexts x workers x 16`` at a time). A
+wave is labelled round by round (:func:`~llm4marl.pipeline.teacher.label_in_rounds`): each round's
+distinct prompts not answered yet become a Ray dataset, one prompt a row, and an actor pool
+(``map_batches`` with ``compute=ActorPoolStrategy(size=workers)``) answers them, each actor holding
+one teacher: the in-process GGUF (loaded once per actor and pool) or an HTTP client of a served
+model.
 
-**Debate and the dataset.** Round r of an agent needs every agent's round r - 1 answer *of the same
-situation*, and nothing of any other situation: so a row is a whole joint situation and an actor
-runs all its agents and rounds, in order, as a local run does. Rows are independent; rounds never
-cross a row boundary.
+**Debate and the dataset.** Round r of an agent needs every agent's round r - 1 answer of the same
+situation: so rounds are successive datasets, and this process builds round r's prompts from round
+r - 1's answers. Score mode is deterministic, so this process keeps one memory of answers (primed
+with what the store holds): a prompt shared by many situations is asked once in the whole run, as
+in a local run (RedBlueDoors-6x6: 218 round-1 prompts, 24 distinct) — when situations themselves
+were the rows, each actor's memory was its own and a run asked 1.7x the prompts.
 
 **The store.** Ray does not write it: its ``write_parquet`` names files with a random uuid and
-appends, which would duplicate every key a rerun relabels. The actors return their results to this
-process, which writes each batch through the same atomic, locked part writes as a local run, after a
-last check under the lock that no other writer stored a situation meanwhile. So a Ray run, a local
-run and a resumed run are interchangeable (same teacher id, same rows) and never store a key twice.
-A killed actor is restarted and its batch retried (``max_restarts``, ``max_task_retries``); if the
-driver itself dies, the batches written are whole and a rerun labels the rest.
+appends, which would duplicate every key a rerun relabels. This process writes each wave's labels
+through the same atomic, locked part writes as a local run, after a last check under the lock that
+no other writer stored a situation meanwhile. So a Ray run, a local run and a resumed run are
+interchangeable (same teacher id, same rows and transcripts) and never store a key twice. A killed
+actor is restarted and its batch retried (``max_restarts``, ``max_task_retries``); if this process
+dies, the waves written are whole and a rerun labels the rest.
 """
 
 from __future__ import annotations
@@ -30,11 +35,11 @@ from typing import Any
 from llm4marl.datasets.store import Dataset
 from llm4marl.errors import UserError
 from llm4marl.pipeline.prompt import Template
-from llm4marl.pipeline.teacher import ContextLabel, Teacher, TeacherSpec
+from llm4marl.pipeline.teacher import Answer, AnswerKey, Ask, ContextLabel, Teacher, TeacherSpec, label_in_rounds
 
 
 class LabelActor:
-    """One Ray actor: a teacher, built once, labelling batches of situations."""
+    """One Ray actor: a teacher, built once per pool, answering batches of asks."""
 
     def __init__(self, spec: TeacherSpec, template: Template, task: str, backend: dict[str, Any]) -> None:
         from llm4marl.pipeline.backends import LlamaCppBackend, OpenAIBackend
@@ -51,19 +56,18 @@ class LabelActor:
         self.teacher = Teacher(model, template, spec, task)
 
     def __call__(self, batch: dict[str, Any]) -> dict[str, Any]:
-        out = []
-        for cid, texts, options in zip(batch["context_id"], batch["texts"], batch["options"], strict=True):
-            label = self.teacher.label(str(cid), pickle.loads(texts), pickle.loads(options))
-            out.append(pickle.dumps(label))
-        return {"context_id": list(batch["context_id"]), "label": out}
+        answers = [pickle.dumps(self.teacher.answer(pickle.loads(ask))) for ask in batch["ask"]]
+        return {"index": list(batch["index"]), "answer": answers}
 
 
 def label_with_ray(dataset: Dataset, spec: TeacherSpec, template: Template, task: str, backend: dict[str, Any],
                    items: list[tuple[str, list[str], list[tuple[str, ...]]]], address: str, workers: int,
                    batch_contexts: int, write: Callable[[list[ContextLabel]], list[ContextLabel]],
+                   memory: dict[AnswerKey, list[float]],
                    on_progress: Callable[[int, int, int], None] | None = None) -> list[ContextLabel]:
-    """Label ``items`` on a Ray actor pool of ``workers``; ``write`` stores each batch (under the
-    store's lock) and returns what of it was new. Returns the labels this run stored."""
+    """Label ``items`` on a Ray actor pool of ``workers``; ``write`` stores each wave (under the
+    store's lock) and returns what of it was new; ``memory`` holds the answers known (score mode)
+    and gains this run's. Returns the labels this run stored."""
     try:
         import ray
         import ray.data
@@ -86,21 +90,37 @@ def label_with_ray(dataset: Dataset, spec: TeacherSpec, template: Template, task
     ctx = ray.data.DataContext.get_current()
     ctx.enable_progress_bars = False
     ctx.verbose_stats_logs = False
-    rows = [{"context_id": cid, "texts": pickle.dumps(texts), "options": pickle.dumps(options)}
-            for cid, texts, options in items]
-    stored: list[ContextLabel] = []
-    done = calls = 0
-    try:
-        ds = ray.data.from_items(rows, override_num_blocks=max(1, len(rows) // batch_contexts))
+
+    def answer_all(asks: list[Ask]) -> list[Answer]:
+        """One round's asks, answered by a fresh actor pool (a dataset per round: rounds depend on
+        each other); in their order."""
+        if not asks:
+            return []
+        rows = [{"index": i, "ask": pickle.dumps(a)} for i, a in enumerate(asks)]
+        per_batch = max(1, min(batch_contexts, len(rows) // (4 * workers)))  # small batches balance the pool
+        ds = ray.data.from_items(rows, override_num_blocks=max(1, len(rows) // per_batch))
         with warnings.catch_warnings():  # restarts have no named parameter yet: Ray warns of ray_remote_args
             warnings.simplefilter("ignore")
-            labelled = ds.map_batches(
+            answered = ds.map_batches(
                 LabelActor, fn_constructor_kwargs={"spec": spec, "template": template, "task": task,
                                                    "backend": backend},
-                batch_size=batch_contexts, batch_format="numpy", compute=ray.data.ActorPoolStrategy(size=workers),
+                batch_size=per_batch, batch_format="numpy",
+                compute=ray.data.ActorPoolStrategy(size=min(workers, len(rows))),
                 num_cpus=threads, max_restarts=3, max_task_retries=3)
-        for batch in labelled.iter_batches(batch_size=None, batch_format="numpy"):
-            results = [pickle.loads(b) for b in batch["label"]]
+        out: list[Answer | None] = [None] * len(asks)
+        for batch in answered.iter_batches(batch_size=None, batch_format="numpy"):
+            for i, answer in zip(batch["index"], batch["answer"], strict=True):
+                out[int(i)] = pickle.loads(answer)
+        if any(a is None for a in out):
+            raise UserError("the Ray pool returned fewer answers than it was asked; rerun to label the rest.")
+        return out  # type: ignore[return-value]
+
+    stored: list[ContextLabel] = []
+    done = calls = 0
+    wave = batch_contexts * workers * 16
+    try:
+        for start in range(0, len(items), wave):
+            results = label_in_rounds(spec, items[start:start + wave], answer_all, memory)
             stored.extend(write(results))
             done += len(results)
             calls += sum(len(r.calls) for r in results)

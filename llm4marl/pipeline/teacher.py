@@ -18,6 +18,11 @@ Many joint situations share one agent's view (RedBlueDoors-6x6: 218 round-1 rows
 prompts), so this cuts the calls several times over without changing a label. Sample mode seeds its
 replies per situation and always asks.
 
+Situations are labelled round by round (:func:`label_in_rounds`): a round's prompts of many
+situations can be answered at once, which is how ``label --ray`` spreads them over workers with one
+memory of answers; one situation at a time is the in-process path. Labels and transcripts are the
+same either way.
+
 Debate: in round r > 1 agent i's prompt carries "Agent j performs X." for every other agent j, X being
 j's most probable option in round r - 1. Every round is kept; ``aggregate`` (last | mean) says which
 distribution the teacher is (the mean over rounds is the voting baseline debate must beat).
@@ -28,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -109,6 +115,36 @@ class AgentLabel:
         return self.options[int(np.argmax(self.probs))]
 
 
+@dataclass(frozen=True)
+class Ask:
+    """One (agent, round) prompt of a joint situation: what the LLM is asked."""
+
+    context_id: str
+    agent: int
+    round: int
+    text: str
+    options: tuple[str, ...]
+    debate: str  # the other agents' round r - 1 choices ("" in round 1)
+
+
+@dataclass
+class Answer:
+    probs: list[float]
+    valid: bool
+    calls: list[Call]
+
+
+AnswerKey = tuple[Any, ...]
+
+
+def answer_key(spec: TeacherSpec, ask: Ask) -> AnswerKey:
+    """Asks with the same key have the same answer: in score mode the prompt (deterministic), in
+    sample mode the situation's own (agent, round) (its replies are seeded per situation)."""
+    if spec.mode == "score":
+        return (ask.agent, ask.text, ask.options, ask.debate)
+    return (ask.context_id, ask.agent, ask.round)
+
+
 @dataclass
 class ContextLabel:
     context_id: str
@@ -152,12 +188,12 @@ class Teacher:
             raise UserError(f"score mode needs log-probabilities, which {backend.name} (an HTTP backend) does not "
                             "return; use --mode sample.")
         self.backend, self.template, self.spec, self.task = backend, template, spec, task
-        self._answers: dict[tuple[int, str, tuple[str, ...], str], list[float]] = {}
+        self._answers: dict[AnswerKey, list[float]] = {}
 
     def remember(self, agent: int, text: str, options: tuple[str, ...], debate: str, probs: list[float]) -> None:
         """Score mode: the answer to the prompt of (agent, text, options, debate) is ``probs``."""
         if self.spec.mode == "score":
-            self._answers[(agent, text, tuple(options), debate)] = list(probs)
+            self._answers[answer_key(self.spec, Ask("", agent, 0, text, tuple(options), debate))] = list(probs)
 
     def prompt(self, observation: str, agent: int, options: tuple[str, ...], debate: str) -> str:
         return self.template.render(self.task, observation, agent, options, debate)
@@ -216,30 +252,61 @@ class Teacher:
         n = sum(votes.values())
         return [votes[o] / n for o in options], True
 
-    # -- a joint situation --------------------------------------------------------------------------
+    # -- one ask, a joint situation -------------------------------------------------------------------
+    def answer(self, ask: Ask) -> Answer:
+        """Ask the LLM one (agent, round) prompt (no memory: see :func:`label_in_rounds`)."""
+        calls: list[Call] = []
+        if self.spec.mode == "score":
+            probs = self._score(ask.context_id, ask.agent, ask.round, ask.text, ask.options, ask.debate, calls)
+            return Answer(probs, True, calls)
+        probs, valid = self._sample(ask.context_id, ask.agent, ask.round, ask.text, ask.options, ask.debate, calls)
+        return Answer(probs, valid, calls)
+
     def label(self, context_id: str, texts: list[str], options: list[tuple[str, ...]]) -> ContextLabel:
         """All agents, all rounds, of one joint situation."""
-        out = ContextLabel(context_id)
-        previous: dict[int, str] = {}
-        for round_ in range(1, self.spec.rounds + 1):
+        return label_in_rounds(self.spec, [(context_id, texts, options)],
+                               lambda asks: [self.answer(a) for a in asks], self._answers)[0]
+
+
+def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], list[tuple[str, ...]]]],
+                    answer_all: Callable[[list[Ask]], list[Answer]],
+                    memory: dict[AnswerKey, list[float]]) -> list[ContextLabel]:
+    """Label joint situations ``(context_id, texts, options)`` round by round: in each round every
+    (situation, agent) prompt is built from the situation's previous round, and the distinct ones
+    that ``memory`` (score mode: answers by prompt, filled here) does not hold go to ``answer_all``
+    at once. An answer's calls belong to the first situation, in order, that asked it; the others
+    count it as reused, as when situations are labelled one after another with one memory."""
+    outs = [ContextLabel(cid) for cid, _, _ in items]
+    previous: list[dict[int, str]] = [{} for _ in items]
+    for round_ in range(1, spec.rounds + 1):
+        asks = [[Ask(cid, agent, round_, text, tuple(opts), debate_lines(previous[i], agent) if round_ > 1 else "")
+                 for agent, (text, opts) in enumerate(zip(texts, options, strict=True))]
+                for i, (cid, texts, options) in enumerate(items)]
+        todo: dict[AnswerKey, Ask] = {}
+        for row in asks:
+            for ask in row:
+                key = answer_key(spec, ask)
+                if key not in memory and key not in todo:
+                    todo[key] = ask
+        fresh = dict(zip(todo, answer_all(list(todo.values())), strict=True))
+        for i, row in enumerate(asks):
             current: dict[int, str] = {}
-            for agent, (text, opts) in enumerate(zip(texts, options, strict=True)):
-                debate = debate_lines(previous, agent) if round_ > 1 else ""
-                if self.spec.mode == "score":
-                    key, valid = (agent, text, tuple(opts), debate), True
-                    probs = self._answers.get(key)
-                    if probs is None:
-                        probs = self._answers[key] = self._score(context_id, agent, round_, text, opts, debate,
-                                                                 out.calls)
-                    else:
-                        out.reused += 1
+            for ask in row:
+                key = answer_key(spec, ask)
+                got = fresh.pop(key, None)  # popped: only its first asker gets the calls
+                if got is not None:
+                    probs, valid = got.probs, got.valid
+                    outs[i].calls.extend(got.calls)
+                    if spec.mode == "score":
+                        memory[key] = probs
                 else:
-                    probs, valid = self._sample(context_id, agent, round_, text, opts, debate, out.calls)
-                label = AgentLabel(agent, round_, opts, probs, valid)
-                out.labels.append(label)
-                current[agent] = label.choice
-            previous = current
-        return out
+                    probs, valid = memory[key], True
+                    outs[i].reused += 1
+                label = AgentLabel(ask.agent, round_, ask.options, probs, valid)
+                outs[i].labels.append(label)
+                current[ask.agent] = label.choice
+            previous[i] = current
+    return outs
 
 
 def spec_dict(spec: TeacherSpec) -> dict[str, Any]:
