@@ -27,15 +27,18 @@ from llm4marl.pipeline.quality import agreement, baselines, oracle_targets
 from llm4marl.pipeline.teacher import Teacher, aggregate
 
 ENVS = ("RedBlueDoors-6x6", "LockedHallway-2Rooms", "BlockedUnlockPickup", "SimpleDoorKey", "LavaDoorKey")
-#: (label, template, length_norm, order_average)
-STYLES = (
-    ("zero-shot", "zeroshot", False, 1),
-    ("zero-shot, length-normalised", "zeroshot", True, 1),
-    ("paper's CoT (Fig. 2)", "cot", False, 1),
-    ("4-shot examples", "kshot", False, 1),
-    ("4-shot examples, length-normalised", "kshot", True, 1),
-    ("options listed", "options", False, 1),
-    ("options listed, averaged over 3 orders", "options", False, 3),
+#: (label, template, length_norm, order_average, other LabelConfig settings)
+STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
+    ("zero-shot", "zeroshot", False, 1, {}),
+    ("zero-shot, length-normalised", "zeroshot", True, 1, {}),
+    ("paper's CoT (Fig. 2)", "cot", False, 1, {}),
+    ("4-shot examples", "kshot", False, 1, {}),
+    ("4-shot examples, length-normalised", "kshot", True, 1, {}),
+    ("4-shot, length-normalised, calibrated on N/A", "kshot", True, 1, {"calibrate": "na"}),
+    ("4-shot, length-normalised, calibrated on the premise", "kshot", True, 1, {"calibrate": "premise"}),
+    ("4-shot, length-normalised, options side by side", "kshot", True, 1, {"batch_options": True}),
+    ("options listed", "options", False, 1, {}),
+    ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )
 
 
@@ -87,7 +90,7 @@ def main() -> None:
                                 "styles": {}, "pairs": len(keys), "model": backend.name}
     for name, v in results["baselines"].items():
         print(f"{name:<44} top-1 {v['top1']:.3f}   mean P(oracle) {v['mean_p']:.3f}")
-    for label, template_name, length_norm, order_average in STYLES:
+    for label, template_name, length_norm, order_average, other in STYLES:
         if args.styles and label not in args.styles:
             continue
         template = load_template(template_name)
@@ -95,7 +98,7 @@ def main() -> None:
         per_round: dict[int, dict] = {1: {}, 2: {}}
         per_env: dict[str, dict] = {}
         for env, _dataset, task, items in work:
-            config = LabelConfig(data=tmp, rounds=2, length_norm=length_norm, order_average=order_average)
+            config = LabelConfig(data=tmp, rounds=2, length_norm=length_norm, order_average=order_average, **other)
             spec = make_spec(config, template, backend.name, backend.sha256)
             teacher = Teacher(backend, template, spec, task)
             for cid, texts, opts in items:

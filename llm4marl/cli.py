@@ -205,6 +205,9 @@ def label(
         "--batch-options/--no-batch-options",
         help="score: decode a prompt's options side by side in one batch (faster; scores differ by "
              "llama.cpp's batching noise, so it is a teacher of its own).")] = False,
+    calibrate: Annotated[str, typer.Option(
+        help="score: subtract each option's value on a content-free observation: none | na (\"N/A\") | "
+             "premise (\"You are agent i.\").")] = "none",
     samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
     temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,
     max_retries: Annotated[int, typer.Option(help="sample: extra asks after an invalid reply.")] = 3,
@@ -229,7 +232,7 @@ def label(
 
     config = LabelConfig(data=data, model=model, backend=backend, base_url=base_url, model_name=model_name,
                          prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
-                         order_average=order_average, batch_options=batch_options, samples=samples,
+                         order_average=order_average, batch_options=batch_options, calibrate=calibrate, samples=samples,
                          temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
                          threads=threads, limit=limit, concurrency=concurrency, ray=ray, workers=workers)

@@ -73,6 +73,44 @@ def test_batch_options_scores_side_by_side(llm, monkeypatch):
     assert np.max(np.abs(np.array(grouped.logprobs) - np.array(rollback.logprobs))) < 0.3
 
 
+def test_calibrated_scores_subtract_the_content_free_prompt(llm):
+    """--calibrate: each option's (length-normalised) value minus its value on the same prompt with
+    a content-free observation, before the softmax; the content-free prompt is scored once per
+    (agent, options, debate)."""
+    from llm4marl.pipeline.teacher import Ask, softmax
+
+    template, task = load_template("kshot"), task_for("redbluedoors", {})
+    options = ("explore", "go to red door", "open red door", "wait")
+    seen = "You are agent 1. Agent 1 sees a closed red door and agent 2, and holds nothing."
+    calls = []
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(llm, name)
+
+        def score(self, prefix, continuations, batch_options=False):
+            calls.append(prefix)
+            return llm.score(prefix, continuations, batch_options)
+
+    for free, calibrate in (("N/A", "na"), ("You are agent 1.", "premise")):
+        spec = TeacherSpec(llm.name, llm.sha256, "kshot", template.sha256, rounds=1, length_norm=True,
+                           calibrate=calibrate)
+        teacher = Teacher(Counting(), template, spec, task)
+        calls.clear()
+        got = teacher.answer(Ask("c", 0, 1, seen, options, "")).probs
+        again = teacher.answer(Ask("d", 0, 1, seen.replace("closed", "open"), options, "")).probs
+        assert len(calls) == 3  # two prompts and one content-free prompt for both
+        values = []
+        for observation in (seen, free):
+            s = llm.score(template.render(task, observation, 0, options, ""), [o + "}" for o in options])
+            values.append(np.array(s.logprobs) / np.array(s.lengths))
+        assert np.allclose(got, softmax(values[0] - values[1]), atol=1e-12) and not np.allclose(got, again)
+        assert not np.allclose(got, softmax(values[0]), atol=1e-3)  # it changed something
+    cot = load_template("cot")
+    with pytest.raises(UserError, match="--calibrate needs a template without reasoning"):
+        Teacher(llm, cot, TeacherSpec(llm.name, llm.sha256, "cot", cot.sha256, calibrate="na"), task)
+
+
 def test_label_a_small_dataset(tiny, tmp_path, llm):
     data = _copy(tiny, tmp_path)
     result = label(LabelConfig(data=data, rounds=2), backend=llm)

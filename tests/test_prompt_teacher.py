@@ -73,8 +73,12 @@ def test_teacher_id_changes_with_every_setting():
     ids = {base.teacher_id, TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, rounds=1).teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "c" * 64).teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id,
-           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, batch_options=True).teacher_id}
-    assert len(ids) == 5 and all(len(i) == 12 for i in ids)
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, batch_options=True).teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="na").teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="premise").teacher_id}
+    assert len(ids) == 7 and all(len(i) == 12 for i in ids)
+    with pytest.raises(UserError, match="unknown --calibrate 'pmi'"):
+        TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="pmi").check()
     assert call_seed(0, "ab", 0, 1, 2) == call_seed(0, "ab", 0, 1, 2) != call_seed(0, "ab", 1, 1, 2)
 
 

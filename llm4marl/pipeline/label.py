@@ -71,6 +71,7 @@ class LabelConfig:
     length_norm: bool = True         # per-token likelihood: the best elicitation measured (README)
     order_average: int = 1
     batch_options: bool = False      # score: decode a prompt's options side by side (faster; own numerics)
+    calibrate: str = "none"          # score: none | na | premise (content-free calibration, issue 14)
     samples: int = 10
     temperature: float = 1.0
     max_retries: int = 3
@@ -202,7 +203,8 @@ def make_spec(config: LabelConfig, template: Template, model: str, model_sha256:
                        prompt_sha256=template.sha256, mode=config.mode, rounds=config.rounds,
                        length_norm=config.length_norm, order_average=config.order_average,
                        samples=config.samples, temperature=config.temperature, max_retries=config.max_retries,
-                       max_tokens=config.max_tokens, seed=config.seed, batch_options=config.batch_options)
+                       max_tokens=config.max_tokens, seed=config.seed, batch_options=config.batch_options,
+                       calibrate=config.calibrate)
     spec.check()
     return spec
 

@@ -40,11 +40,14 @@ from typing import Any
 import numpy as np
 
 from llm4marl.errors import UserError
-from llm4marl.pipeline.backends import Backend
+from llm4marl.pipeline.backends import Backend, Scores
 from llm4marl.pipeline.prompt import CLOSE, Template, debate_lines, parse_reply
 
 MODES = ("score", "sample")
 AGGREGATES = ("last", "mean", "first")  # first: round 1 alone, i.e. the same teacher without debate
+CALIBRATIONS = ("none", "na", "premise")
+#: TeacherSpec fields added after labels were published, with the value they had implicitly before
+LATER_SETTINGS: dict[str, Any] = {"batch_options": False, "calibrate": "none"}
 
 
 @dataclass(frozen=True)
@@ -65,12 +68,14 @@ class TeacherSpec:
     max_tokens: int = 16         # sample: tokens per reply after the prompt (plus reasoning)
     seed: int = 0
     batch_options: bool = False  # score: a prompt's options decoded side by side (LlamaCppBackend)
+    calibrate: str = "none"      # score: none | na | premise (content-free input; see Teacher._content_free)
 
     @property
     def teacher_id(self) -> str:
         fields = asdict(self)
-        if not self.batch_options:  # settings added later hash only when set: older ids stay valid
-            del fields["batch_options"]
+        for name, default in LATER_SETTINGS.items():  # settings added later hash only when set: old ids stay valid
+            if fields[name] == default:
+                del fields[name]
         return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
 
     def check(self) -> None:
@@ -84,6 +89,10 @@ class TeacherSpec:
             raise UserError("--order-average must be at least 1.")
         if self.batch_options and self.mode != "score":
             raise UserError("--batch-options is a setting of score mode; drop it with --mode sample.")
+        if self.calibrate not in CALIBRATIONS:
+            raise UserError(f"unknown --calibrate {self.calibrate!r}; choose {', '.join(CALIBRATIONS)}.")
+        if self.calibrate != "none" and self.mode != "score":
+            raise UserError("--calibrate is a setting of score mode; drop it with --mode sample.")
 
 
 @dataclass
@@ -188,7 +197,11 @@ class Teacher:
             raise UserError(f"score mode needs log-probabilities, which {backend.name} (an HTTP backend) does not "
                             "return; use --mode sample.")
         self.backend, self.template, self.spec, self.task = backend, template, spec, task
+        if spec.calibrate != "none" and template.reasoning_tokens:
+            raise UserError(f"--calibrate needs a template without reasoning; {template.name} reasons first "
+                            "(its content-free prompt would need reasoning of its own).")
         self._answers: dict[AnswerKey, list[float]] = {}
+        self._calibration: dict[tuple[int, tuple[str, ...], str], np.ndarray] = {}
 
     def remember(self, agent: int, text: str, options: tuple[str, ...], debate: str, probs: list[float]) -> None:
         """Score mode: the answer to the prompt of (agent, text, options, debate) is ``probs``."""
@@ -215,15 +228,38 @@ class Teacher:
                 prompt += reasoning + template.answer_cue if gen.stopped else \
                     reasoning.rstrip() + "\n" + template.answer_line.replace("$agent", str(agent + 1))
             scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=spec.batch_options)
-            values = np.asarray(scores.logprobs, dtype=np.float64)
-            if spec.length_norm:
-                values = values / np.asarray(scores.lengths, dtype=np.float64)
+            values = self._values(scores)
+            if spec.calibrate != "none":
+                values = values - self._content_free(agent, order, debate)
             probs = softmax(values)
             back = {o: p for o, p in zip(order, probs, strict=True)}
             total += np.asarray([back[o] for o in options])
             calls.append(Call(agent, round_, prompt, reasoning, [float(v) for v in scores.logprobs],
                               scores.prompt_tokens, n_reason, seconds + scores.seconds, 0))
         return list(total / total.sum())
+
+    def _values(self, scores: Scores) -> np.ndarray:
+        values = np.asarray(scores.logprobs, dtype=np.float64)
+        if self.spec.length_norm:
+            values = values / np.asarray(scores.lengths, dtype=np.float64)
+        return values
+
+    def _content_free(self, agent: int, order: tuple[str, ...], debate: str) -> np.ndarray:
+        """Calibration: the option values of the same prompt with a content-free observation,
+        scored once per (agent, options, debate) and remembered. Subtracted from the values before
+        the softmax, they make Holtzman et al.'s domain-conditional PMI, log P(option | prompt) -
+        log P(option | content-free prompt); over a softmax of the options that is Zhao et al.'s
+        contextual calibration too (dividing by the content-free probabilities differs only by a
+        constant), so the two differ by their content-free input alone: ``na`` the observation
+        "N/A" (Zhao's), ``premise`` the observation's first sentence, "You are agent i." (who is
+        asked, nothing of what it sees: the domain premise)."""
+        key = (agent, order, debate)
+        if key not in self._calibration:
+            observation = "N/A" if self.spec.calibrate == "na" else f"You are agent {agent + 1}."
+            prompt = self.prompt(observation, agent, order, debate)
+            scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=self.spec.batch_options)
+            self._calibration[key] = self._values(scores)
+        return self._calibration[key]
 
     def _sample(self, context_id: str, agent: int, round_: int, observation: str,
                 options: tuple[str, ...], debate: str, calls: list[Call]) -> tuple[list[float], bool]:
