@@ -1,7 +1,7 @@
 """``llm4marl label DATA --ray ADDRESS``: the situations not yet labelled, labelled by a Ray actor pool.
 
-The situations still to label are taken in waves (``batch_contexts x workers x 16`` at a time). A
-wave is labelled round by round (:func:`~llm4marl.pipeline.teacher.label_in_rounds`): each round's
+The situations still to label are taken in waves (``batch_contexts x workers x 16``, 128 x workers by
+default). A wave is labelled round by round (:func:`~llm4marl.pipeline.teacher.label_in_rounds`): each round's
 distinct prompts not answered yet become a Ray dataset, one prompt a row, and an actor pool
 (``map_batches`` with ``compute=ActorPoolStrategy(size=workers)``) answers them, each actor holding
 one teacher: the in-process GGUF (loaded once per actor and pool) or an HTTP client of a served
