@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0}
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1}
 BASE = {**MAPPO, "teacher": "oracle", "anneal_steps": 10**9, "eval_every": 10**6, "eval_episodes": 10}
 
 

@@ -29,7 +29,7 @@ from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 
 #: MAPPO's actor settings, the defaults before the student measurements chose others (docs/results.md,
 #: "The student"); ``speed`` and ``curves`` keep them, so their figures stay comparable with earlier ones.
-MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0}
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1}
 TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
             "uniform": {"teacher": "uniform"}, "oracle": {"teacher": "oracle"}}
 
@@ -63,6 +63,7 @@ STUDENTS = {
     "gru 5x1": {**MAPPO, "actor": "gru"},
     "gru 5x1 d10 h128": {**MAPPO, "actor": "gru", "distill_epochs": 10, "hidden": 128},
     "gru 15x4 h128": {**MAPPO, "actor": "gru", "epochs": 15, "minibatches": 4, "hidden": 128},
+    "gru 5x4 d10 h128": {**MAPPO, "actor": "gru", "minibatches": 4, "distill_epochs": 10, "hidden": 128},
     "map 5x1": {**MAPPO, "actor": "map"},
     "default": {},
     "default, lambda 0": {"teacher_coef": 0.0},

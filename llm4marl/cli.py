@@ -387,12 +387,16 @@ def train(
              "map, CNN).")] = None,
     hidden: Annotated[int | None, typer.Option(help="Hidden units of actor and critic (default 128).")] = None,
     epochs: Annotated[int | None, typer.Option(help="PPO epochs per batch (default 5).")] = None,
-    minibatches: Annotated[int | None, typer.Option(help="PPO minibatches per epoch (default 1).")] = None,
+    minibatches: Annotated[int | None, typer.Option(help="PPO minibatches per epoch (default 4; MAPPO: 1).")] = None,
     entropy_coef: Annotated[float | None, typer.Option(help="Entropy bonus (default 0; MAPPO's is 0.01).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam step size (default 5e-4).")] = None,
     schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive | plateau.")] = None,
     distill_epochs: Annotated[int | None, typer.Option(
         help="Extra actor-only passes of the KL term over each batch's labelled steps (default 10).")] = None,
+    advisor: Annotated[float | None, typer.Option(
+        help="ADVISOR's alpha: weight each labelled step's KL by exp(-alpha KL(teacher || an imitation-only head)) "
+             "and its RL loss by the rest, so RL decides where the teacher cannot be followed (default 0: off).")
+    ] = None,
     seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
@@ -423,7 +427,7 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "schedule": schedule, "distill_epochs": distill_epochs,
-             "refresh": refresh, "aggregate": aggregate, "label": label}
+             "advisor": advisor, "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:
         settings["env_kwargs"] = _parse_env_args(env_arg)

@@ -169,6 +169,7 @@ def test_metrics_hold_the_new_columns(tmp_path: Path):
 def test_the_defaults_are_the_measured_student(tmp_path: Path):
     cfg = TrainConfig(env="SimpleDoorKey", out=tmp_path / "d", total_steps=300_000)
     assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
+    assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 4, 0.0)
     assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
     assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
 
@@ -191,3 +192,63 @@ def test_a_run_saved_before_the_student_settings_loads_as_what_it_was(tmp_path: 
     assert json.loads((run / "config.json").read_text())["actor"] == "view"
     greedy, _ = evaluate_run(run, episodes=2, seed=1, save=False)
     assert greedy.episodes == 2
+
+
+# -- ADVISOR (--advisor ALPHA) ---------------------------------------------------------------------
+
+def test_advisor_weights_follow_how_well_the_auxiliary_head_imitates():
+    from llm4marl.distill.losses import advisor_weights, kl_per_step, kl_to_teacher, ppo_policy_loss
+
+    teacher = torch.tensor([[1.0, 0.0], [0.5, 0.5], [1.0, 0.0]])
+    aux = torch.log(torch.tensor([[0.9, 0.1], [0.5, 0.5], [0.1, 0.9]])).requires_grad_()
+    mask = torch.tensor([1.0, 1.0, 0.0])
+    w = advisor_weights(teacher, aux, mask, alpha=2.0)
+    assert not w.requires_grad
+    assert w[0].item() == pytest.approx(0.9 ** 2)          # exp(-2 KL), KL = -log 0.9
+    assert w[1].item() == pytest.approx(1.0) and w[2].item() == 0.0  # perfect imitation; no label
+    student = torch.log(torch.tensor([[0.6, 0.4], [0.2, 0.8], [0.3, 0.7]]))
+    per_step = kl_per_step(teacher, student)
+    weighted = kl_to_teacher(teacher, student, mask, w)
+    assert weighted.item() == pytest.approx(float((per_step[:2] * w[:2]).sum() / 2))
+    assert kl_to_teacher(teacher, student, mask, torch.ones(3)).item() == pytest.approx(
+        kl_to_teacher(teacher, student, mask).item())
+    new, old, adv = torch.tensor([0.1, -0.2, 0.3]), torch.zeros(3), torch.tensor([1.0, -1.0, 2.0])
+    plain = ppo_policy_loss(new, old, adv, 0.2)[0]
+    assert ppo_policy_loss(new, old, adv, 0.2, torch.ones(3))[0].item() == pytest.approx(plain.item())
+    assert ppo_policy_loss(new, old, adv, 0.2, torch.zeros(3))[0].item() == 0.0
+
+
+def test_the_auxiliary_head_shares_the_features_and_changes_no_logit():
+    env = make("RedBlueDoors-6x6")
+    env.reset(seed=0)
+    for kind in ("view", "gru", "map"):
+        torch.manual_seed(0)
+        inp, net = build_actor(kind, env, 16, aux=True)
+        x = torch.rand(3, 4, inp.dim)
+        if kind == "gru":
+            h, starts = torch.rand(4, 16), torch.zeros(3, 4)
+            logits, aux = net.sequence_with_aux(x, h, starts)
+            assert torch.equal(logits, net.sequence(x, h, starts))
+        else:
+            logits, aux = net.with_aux(x[0])
+            assert torch.equal(logits, net(x[0]))
+        assert aux.shape == logits.shape and not torch.equal(aux, logits)
+        assert not hasattr(build_actor(kind, env, 16)[1], "aux")  # off: the network (and its seeds) as before
+
+
+def test_advisor_trains_its_auxiliary_head_and_resumes_exactly(tmp_path: Path):
+    kw = {**TINY, "teacher": "oracle", "advisor": 4.0, "distill_epochs": 2, "anneal_steps": 10**6}
+    full = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "full", total_steps=4 * 64, **kw))
+    weights = [r["advisor_weight"] for r in full.metrics]
+    assert all(0.0 < w <= 1.0 for w in weights) and weights[-1] > weights[0]  # the auxiliary head learns
+    train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "cut", total_steps=2 * 64, **kw))
+    resumed = train(TrainConfig(env="-", out=tmp_path / "cut", total_steps=4 * 64), resume=True)
+    drop = ("sps", "seconds")
+    assert _nan_equal([{k: v for k, v in r.items() if k not in drop} for r in full.metrics],
+                      [{k: v for k, v in r.items() if k not in drop} for r in resumed.metrics])
+    greedy, _ = evaluate_run(tmp_path / "full", episodes=2, seed=1, save=False)  # the checkpoint loads
+    assert greedy.episodes == 2
+    off = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "off", total_steps=64, **{**kw, "advisor": 0.0}))
+    assert math.isnan(off.metrics[0]["advisor_weight"])
+    with pytest.raises(UserError, match="--advisor"):
+        Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", advisor=-1.0))

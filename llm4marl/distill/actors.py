@@ -155,6 +155,11 @@ class MLPActor(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
 
+    def with_aux(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, the auxiliary head's logits) from the same features (``--advisor``)."""
+        features = self.net[:-1](x)
+        return self.net[-1](features), self.aux(features)
+
 
 class GRUActor(nn.Module):
     """rMAPPO's recurrent actor: MLP base, one GRU layer, LayerNorm, the action head. One GRU cell
@@ -188,12 +193,24 @@ class GRUActor(nn.Module):
     def sequence(self, x: torch.Tensor, h: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
         """x [L, N, D] from hidden state h [N, H]; ``starts[t]`` 1 where an episode begins at step t
         (its hidden state is zeroed first). Returns logits [L, N, 7]."""
+        return self._unroll(x, h, starts, aux=False)[0]
+
+    def sequence_with_aux(self, x: torch.Tensor, h: torch.Tensor, starts: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sequence` and the auxiliary head's logits from the same features (``--advisor``)."""
+        return self._unroll(x, h, starts, aux=True)
+
+    def _unroll(self, x: torch.Tensor, h: torch.Tensor, starts: torch.Tensor, aux: bool
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
         z = self.base(x)
-        out = []
+        out, out_aux = [], []
         for t in range(len(x)):
             h = self.cell(z[t], h * (1.0 - starts[t, :, None]))
-            out.append(self.head(self.norm(h)))
-        return torch.stack(out)
+            features = self.norm(h)
+            out.append(self.head(features))
+            if aux:
+                out_aux.append(self.aux(features))
+        return torch.stack(out), torch.stack(out_aux) if aux else None
 
 
 class MapActor(nn.Module):
@@ -214,8 +231,16 @@ class MapActor(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self._joined(x))
+
+    def with_aux(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, the auxiliary head's logits) from the same features (``--advisor``)."""
+        features = self.head[:-1](self._joined(x))
+        return self.head[-1](features), self.aux(features)
+
+    def _joined(self, x: torch.Tensor) -> torch.Tensor:
         grid = x[:, : self.split].reshape(-1, *self.shape)
-        return self.head(torch.cat([self.conv(grid), x[:, self.split:]], dim=1))
+        return torch.cat([self.conv(grid), x[:, self.split:]], dim=1)
 
 
 def actor_input(kind: str, env: GridParallelEnv) -> ActorInput:
@@ -228,10 +253,14 @@ def actor_input(kind: str, env: GridParallelEnv) -> ActorInput:
     raise UserError(f"unknown --actor {kind!r}; choose {', '.join(ACTORS)}.")
 
 
-def build_actor(kind: str, env: GridParallelEnv, hidden: int) -> tuple[ActorInput, nn.Module]:
-    """The input encoder and the (untrained) network of actor ``kind`` for ``env``."""
+def build_actor(kind: str, env: GridParallelEnv, hidden: int, aux: bool = False) -> tuple[ActorInput, nn.Module]:
+    """The input encoder and the (untrained) network of actor ``kind`` for ``env``; with ``aux``,
+    a second action head ``aux`` on the same features (ADVISOR's imitation-only head)."""
     inp = actor_input(kind, env)
-    return inp, inp.network(hidden)
+    net = inp.network(hidden)
+    if aux:
+        net.aux = _layer(hidden, N_ACTIONS, 0.01)
+    return inp, net
 
 
 def observe(inp: ActorInput, envs: list[GridParallelEnv], obs: list[dict],

@@ -31,7 +31,7 @@ class TrainConfig:
     num_envs: int = 16                # [P]
     rollout_steps: int = 128          # per env per iteration [P]
     epochs: int = 5                   # [O] (MAPPO uses 15 for hard tasks; 5 keeps CPU iterations short)
-    minibatches: int = 1              # [M]
+    minibatches: int = 4              # [S] (MAPPO: 1; 4 takes in what 15 x 4 epochs do at 5 x 1's cost)
     lr: float = 5e-4                  # [M]
     adam_eps: float = 1e-5            # [M]
     gamma: float = 0.99               # [M]
@@ -47,6 +47,8 @@ class TrainConfig:
     chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
     distill_epochs: int = 10          # extra actor-only passes over the batch's labelled steps, loss lambda*KL [S]
     distill_minibatches: int = 4      # minibatches of each of those passes [O]
+    advisor: float = 0.0              # ADVISOR's alpha: each labelled step's KL weighted by w = exp(-alpha KL(pi_T ||
+    #                                   pi_aux)), its RL loss by 1 - w (pi_aux: an imitation-only head); 0: off [O]
     schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau (distill/schedules.py) [O]
     seed: int = 0
     eval_every: int = 10              # iterations between greedy evaluations [O]
@@ -110,6 +112,8 @@ def check(config: TrainConfig) -> None:
         raise UserError(f"unknown --actor {config.actor!r}; choose {', '.join(ACTORS)}.")
     if config.schedule not in SCHEDULES:
         raise UserError(f"unknown --schedule {config.schedule!r}; choose {', '.join(SCHEDULES)}.")
+    if config.advisor < 0:
+        raise UserError("--advisor (ADVISOR's alpha) must be >= 0; 0 turns it off.")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

@@ -64,7 +64,7 @@ def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], A
     config = read_config(run, path.name)
     state = load_checkpoint(path)
     inp, actor = build_actor(config.get("actor", "view"), make(config["env"], **config.get("env_kwargs", {})),
-                             config["hidden"])
+                             config["hidden"], aux=config.get("advisor", 0.0) > 0)
     actor.load_state_dict(state["actor"])
     actor.eval()
     return config, inp, actor

@@ -27,15 +27,17 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_v
     return advantages, advantages + values
 
 
-def ppo_policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor,
-                    clip: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Clipped surrogate, to minimise: -mean(min(r A, clip(r, 1-e, 1+e) A)).
+def ppo_policy_loss(new_logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor, clip: float,
+                    weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Clipped surrogate, to minimise: -mean(min(r A, clip(r, 1-e, 1+e) A)), each agent-step
+    weighted by ``weights`` if given (ADVISOR's 1 - w).
     Returns (loss, approx KL(old || new) = mean((r - 1) - log r), clip fraction)."""
     log_ratio = new_logp - old_logp
     ratio = log_ratio.exp()
     unclipped = ratio * advantages
     clipped = ratio.clamp(1.0 - clip, 1.0 + clip) * advantages
-    loss = -torch.min(unclipped, clipped).mean()
+    surrogate = torch.min(unclipped, clipped)
+    loss = -(surrogate if weights is None else surrogate * weights).mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1.0) - log_ratio).mean()
         clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
@@ -60,15 +62,33 @@ def clipped_value_loss(values: torch.Tensor, old_values: torch.Tensor, returns: 
     return torch.max(a, b).mean()
 
 
-def kl_to_teacher(teacher_probs: torch.Tensor, student_logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def kl_per_step(teacher_probs: torch.Tensor, student_logp: torch.Tensor) -> torch.Tensor:
+    """KL(pi_T || pi_theta) of each agent-step: [N, actions] twice -> [N]."""
+    safe = teacher_probs.clamp_min(1e-12)
+    return (teacher_probs * (safe.log() - student_logp)).sum(-1)
+
+
+def kl_to_teacher(teacher_probs: torch.Tensor, student_logp: torch.Tensor, mask: torch.Tensor,
+                  weights: torch.Tensor | None = None) -> torch.Tensor:
     """KL(pi_T || pi_theta) averaged over the agent-steps that have a teacher (``mask`` 1), never a
     sum: the balance with the RL loss must not depend on batch size. 0 when no step has a teacher.
+    With ``weights`` (ADVISOR's w), each step's KL is weighted, the mean still over the masked steps.
 
-    ``teacher_probs``, ``student_logp``: [N, actions]; ``mask``: [N]."""
-    safe = teacher_probs.clamp_min(1e-12)
-    per_step = (teacher_probs * (safe.log() - student_logp)).sum(-1)
-    n = mask.sum()
-    return (per_step * mask).sum() / n.clamp_min(1.0)
+    ``teacher_probs``, ``student_logp``: [N, actions]; ``mask``, ``weights``: [N]."""
+    per_step = kl_per_step(teacher_probs, student_logp) * mask
+    if weights is not None:
+        per_step = per_step * weights
+    return per_step.sum() / mask.sum().clamp_min(1.0)
+
+
+def advisor_weights(teacher_probs: torch.Tensor, aux_logp: torch.Tensor, mask: torch.Tensor,
+                    alpha: float) -> torch.Tensor:
+    """ADVISOR's per-step imitation weight (Weihs et al. 2021, "Bridging the Imitation Gap by
+    Adaptive Insubordination"): w = exp(-alpha KL(pi_T || pi_aux)), pi_aux an auxiliary head
+    trained by imitation alone. Where even it cannot follow the teacher -- the teacher acts on what
+    the student does not see -- w is small and RL decides. No gradient; 0 where ``mask`` is 0."""
+    with torch.no_grad():
+        return torch.exp(-alpha * kl_per_step(teacher_probs, aux_logp)) * mask
 
 
 class RunningNorm:

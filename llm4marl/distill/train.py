@@ -37,7 +37,14 @@ from llm4marl.datasets.store import Dataset
 from llm4marl.distill import schedules
 from llm4marl.distill.actors import build_actor, observe
 from llm4marl.distill.config import TrainConfig, check
-from llm4marl.distill.losses import RunningNorm, clipped_value_loss, gae, kl_to_teacher, ppo_policy_loss
+from llm4marl.distill.losses import (
+    RunningNorm,
+    advisor_weights,
+    clipped_value_loss,
+    gae,
+    kl_to_teacher,
+    ppo_policy_loss,
+)
 from llm4marl.distill.networks import N_ACTIONS, Critic, CriticInput
 from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
@@ -84,7 +91,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
-        self.actor_input, self.actor = build_actor(config.actor, self.envs[0], config.hidden)
+        self.actor_input, self.actor = build_actor(config.actor, self.envs[0], config.hidden, aux=config.advisor > 0)
         self.critic_input = CriticInput(self.envs[0])
         self.critic = Critic(self.critic_input.dim, config.hidden)
         self.optim = torch.optim.Adam([*self.actor.parameters(), *self.critic.parameters()], lr=config.lr,
@@ -281,19 +288,30 @@ class Trainer:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
-                                                  "clip_fraction", "kl_to_teacher")}
+                                                  "clip_fraction", "kl_to_teacher", "advisor_weight")}
         count = 0
         params = [*self.actor.parameters(), *self.critic.parameters()]
+        advisor = cfg.advisor > 0 and coef > 0
         for _ in range(cfg.epochs):
             for minibatch in batch.minibatches(cfg.minibatches):
-                idx, logp_all = batch.log_probs(minibatch)
+                if advisor:
+                    idx, logp_all, aux_logp = batch.log_probs_with_aux(minibatch)
+                    w = advisor_weights(teacher[idx], aux_logp, has_t[idx], cfg.advisor)
+                else:
+                    idx, logp_all = batch.log_probs(minibatch)
                 new_logp = logp_all.gather(1, act[idx, None]).squeeze(1)
-                policy_loss, approx_kl, clip_frac = ppo_policy_loss(new_logp, old_logp[idx], adv[idx], cfg.clip)
+                policy_loss, approx_kl, clip_frac = ppo_policy_loss(new_logp, old_logp[idx], adv[idx], cfg.clip,
+                                                                    1.0 - w if advisor else None)
                 entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
                 values = self.critic(critic_in[idx])
                 value_loss = clipped_value_loss(values, old_val_n[idx], returns_n[idx], cfg.clip, cfg.huber_delta)
                 kl = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
-                loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + coef * kl
+                imitation = kl
+                if advisor:  # the main head imitates where the auxiliary one can; the auxiliary always
+                    imitation = (kl_to_teacher(teacher[idx], logp_all, has_t[idx], w)
+                                 + kl_to_teacher(teacher[idx], aux_logp, has_t[idx]))
+                    sums["advisor_weight"] += float(w.sum() / has_t[idx].sum().clamp_min(1.0))
+                loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + coef * imitation
                 self._step(self.optim, loss, params)
                 for k, v in (("policy_loss", policy_loss), ("value_loss", value_loss), ("entropy", entropy),
                              ("approx_kl", approx_kl), ("clip_fraction", clip_frac), ("kl_to_teacher", kl)):
@@ -302,6 +320,8 @@ class Trainer:
         out = {k: v / count for k, v in sums.items()}
         if not has_t.any():
             out["kl_to_teacher"] = math.nan
+        if not (advisor and has_t.any()):
+            out["advisor_weight"] = math.nan
         out["kl_after_distill"] = math.nan
         if cfg.distill_epochs > 0 and coef > 0 and has_t.any():
             out["kl_after_distill"] = self._distill(batch, teacher, has_t, coef)
@@ -317,8 +337,15 @@ class Trainer:
         labelled = torch.nonzero(has_t > 0).squeeze(1)
         for _ in range(cfg.distill_epochs):
             for minibatch in batch.minibatches(cfg.distill_minibatches, labelled):
-                idx, logp_all = batch.log_probs(minibatch)
-                self._step(self.distill_optim, kl_to_teacher(teacher[idx], logp_all, has_t[idx]), params)
+                if cfg.advisor > 0:
+                    idx, logp_all, aux_logp = batch.log_probs_with_aux(minibatch)
+                    w = advisor_weights(teacher[idx], aux_logp, has_t[idx], cfg.advisor)
+                    loss = (kl_to_teacher(teacher[idx], logp_all, has_t[idx], w)
+                            + kl_to_teacher(teacher[idx], aux_logp, has_t[idx]))
+                else:
+                    idx, logp_all = batch.log_probs(minibatch)
+                    loss = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
+                self._step(self.distill_optim, loss, params)
         with torch.no_grad():
             kl, n = 0.0, 0
             for minibatch in batch.minibatches(1, labelled):
@@ -412,6 +439,10 @@ class _Rows:
     def log_probs(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return idx, torch.log_softmax(self.actor(self.x[idx]), -1)
 
+    def log_probs_with_aux(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        logits, aux = self.actor.with_aux(self.x[idx])
+        return idx, torch.log_softmax(logits, -1), torch.log_softmax(aux, -1)
+
 
 class _Chunks:
     """A recurrent actor's minibatches, as rMAPPO trains them: chunks of ``length`` consecutive
@@ -449,6 +480,13 @@ class _Chunks:
         logits = self.actor.sequence(self.x[t, b], self.hidden[self.t0[chunks], self.b[chunks]], self.starts[t, b])
         alive = self.keep[t, b]
         return self.position[t, b][alive], torch.log_softmax(logits[alive], -1)
+
+    def log_probs_with_aux(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        t, b = self._rows(chunks)
+        logits, aux = self.actor.sequence_with_aux(self.x[t, b], self.hidden[self.t0[chunks], self.b[chunks]],
+                                                   self.starts[t, b])
+        alive = self.keep[t, b]
+        return self.position[t, b][alive], torch.log_softmax(logits[alive], -1), torch.log_softmax(aux[alive], -1)
 
 
 class _Refresher:
@@ -497,8 +535,8 @@ class _Refresher:
 
 
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",
-                  "kl_to_teacher", "kl_after_distill", "teacher_coef", "teacher_return", "label_hit_rate",
-                  "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
+                  "kl_to_teacher", "kl_after_distill", "advisor_weight", "teacher_coef", "teacher_return",
+                  "label_hit_rate", "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
                   "clip_fraction", "eval_success_rate", "eval_mean_return", "eval_episode_length")
 
 
