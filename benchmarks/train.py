@@ -67,6 +67,8 @@ STUDENTS = {
     "map 5x1": {**MAPPO, "actor": "map"},
     "default": {},
     "default, lambda 0": {"teacher_coef": 0.0},
+    "default 5x4": {"minibatches": 4},  # four minibatches (docs/results.md, "The student")
+    "default 5x4, lambda 0": {"minibatches": 4, "teacher_coef": 0.0},
 }
 
 

@@ -387,7 +387,8 @@ def train(
              "map, CNN).")] = None,
     hidden: Annotated[int | None, typer.Option(help="Hidden units of actor and critic (default 128).")] = None,
     epochs: Annotated[int | None, typer.Option(help="PPO epochs per batch (default 5).")] = None,
-    minibatches: Annotated[int | None, typer.Option(help="PPO minibatches per epoch (default 4; MAPPO: 1).")] = None,
+    minibatches: Annotated[int | None, typer.Option(
+        help="PPO minibatches per epoch (default 1; 4 learns the multi-agent envs in fewer env steps).")] = None,
     entropy_coef: Annotated[float | None, typer.Option(help="Entropy bonus (default 0; MAPPO's is 0.01).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam step size (default 5e-4).")] = None,
     schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive | plateau.")] = None,

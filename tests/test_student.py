@@ -169,7 +169,7 @@ def test_metrics_hold_the_new_columns(tmp_path: Path):
 def test_the_defaults_are_the_measured_student(tmp_path: Path):
     cfg = TrainConfig(env="SimpleDoorKey", out=tmp_path / "d", total_steps=300_000)
     assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
-    assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 4, 0.0)
+    assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 1, 0.0)
     assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
     assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
 

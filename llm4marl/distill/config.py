@@ -31,7 +31,8 @@ class TrainConfig:
     num_envs: int = 16                # [P]
     rollout_steps: int = 128          # per env per iteration [P]
     epochs: int = 5                   # [O] (MAPPO uses 15 for hard tasks; 5 keeps CPU iterations short)
-    minibatches: int = 4              # [S] (MAPPO: 1; 4 takes in what 15 x 4 epochs do at 5 x 1's cost)
+    minibatches: int = 1              # [M] (4: multi-agent tasks learn faster per env step, DoorKey ends less
+    #                                   stable; docs/results.md, "The student")
     lr: float = 5e-4                  # [M]
     adam_eps: float = 1e-5            # [M]
     gamma: float = 0.99               # [M]
