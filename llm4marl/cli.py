@@ -398,6 +398,9 @@ def train(
         help="ADVISOR's alpha: weight each labelled step's KL by exp(-alpha KL(teacher || an imitation-only head)) "
              "and its RL loss by the rest, so RL decides where the teacher cannot be followed (default 0: off).")
     ] = None,
+    jump_start: Annotated[int | None, typer.Option(
+        help="Jump-Start RL: the teacher acts for the first H steps of every episode, H shrinking to 0 at "
+             "--anneal-steps; those steps train the KL term only (default 0: off).")] = None,
     seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
@@ -428,7 +431,7 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "schedule": schedule, "distill_epochs": distill_epochs,
-             "advisor": advisor, "refresh": refresh, "aggregate": aggregate, "label": label}
+             "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:
         settings["env_kwargs"] = _parse_env_args(env_arg)

@@ -252,3 +252,36 @@ def test_advisor_trains_its_auxiliary_head_and_resumes_exactly(tmp_path: Path):
     assert math.isnan(off.metrics[0]["advisor_weight"])
     with pytest.raises(UserError, match="--advisor"):
         Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", advisor=-1.0))
+
+
+def test_jump_start_lets_the_teacher_act_and_keeps_its_steps_out_of_ppo_and_the_success(tmp_path: Path):
+    kw = {**TINY, "teacher": "oracle", "anneal_steps": 10**6}
+    student = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "a", **kw))
+    for _ in range(4):
+        student.iteration()
+    assert student.episodes_started == 2  # an untrained student ends no episode in 128 steps (time limit 150)
+    jumped = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "b", **{**kw, "jump_start": 1000}))
+    rows = [jumped.iteration() for _ in range(4)]
+    assert jumped.episodes_started > 6  # the chooser acting finishes episode after episode
+    for r in rows:  # the teacher acted every step: nothing for PPO, no episode of the student's own
+        assert r["teacher_acted"] == 1.0 and r["jump_start"] == 1000
+        assert r["policy_loss"] == 0.0 and r["value_loss"] == 0.0
+        assert r["episodes"] == 0 and math.isnan(r["success_rate"])
+        assert r["kl_to_teacher"] > 0.0  # ... but the KL term learns from its steps
+
+
+def test_jump_start_shrinks_to_zero_at_the_anneal_and_resumes_exactly(tmp_path: Path):
+    kw = {**TINY, "teacher": "oracle", "jump_start": 10, "anneal_steps": 4 * 64}
+    full = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "full", total_steps=6 * 64, **kw))
+    assert [r["jump_start"] for r in full.metrics] == [10, 8, 5, 3, 0, 0]  # ceil(10 (1 - steps / 256))
+    acted = [r["teacher_acted"] for r in full.metrics]
+    assert acted[0] > acted[3] > 0.0 and acted[4] == 0.0
+    train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "cut", total_steps=3 * 64, **kw))
+    resumed = train(TrainConfig(env="-", out=tmp_path / "cut", total_steps=6 * 64), resume=True)
+    drop = ("sps", "seconds")
+    assert _nan_equal([{k: v for k, v in r.items() if k not in drop} for r in full.metrics],
+                      [{k: v for k, v in r.items() if k not in drop} for r in resumed.metrics])
+    with pytest.raises(UserError, match="--jump-start needs a teacher"):
+        Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", jump_start=5))
+    with pytest.raises(UserError, match="--jump-start"):
+        Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", teacher="oracle", jump_start=-1))

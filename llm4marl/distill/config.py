@@ -50,6 +50,8 @@ class TrainConfig:
     distill_minibatches: int = 4      # minibatches of each of those passes [O]
     advisor: float = 0.0              # ADVISOR's alpha: each labelled step's KL weighted by w = exp(-alpha KL(pi_T ||
     #                                   pi_aux)), its RL loss by 1 - w (pi_aux: an imitation-only head); 0: off [O]
+    jump_start: int = 0               # Jump-Start RL: the teacher acts for the first H steps of every episode, H
+    #                                   shrinking linearly to 0 at anneal_steps; its steps train the KL term only [O]
     schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau (distill/schedules.py) [O]
     seed: int = 0
     eval_every: int = 10              # iterations between greedy evaluations [O]
@@ -115,6 +117,10 @@ def check(config: TrainConfig) -> None:
         raise UserError(f"unknown --schedule {config.schedule!r}; choose {', '.join(SCHEDULES)}.")
     if config.advisor < 0:
         raise UserError("--advisor (ADVISOR's alpha) must be >= 0; 0 turns it off.")
+    if config.jump_start < 0:
+        raise UserError("--jump-start (steps the teacher acts at each episode's start) must be >= 0; 0 turns it off.")
+    if config.jump_start > 0 and (config.teacher_kind is None or config.teacher_coef == 0):
+        raise UserError("--jump-start needs a teacher to act: give --labels or --teacher, and --teacher-coef > 0.")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

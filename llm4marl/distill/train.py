@@ -13,8 +13,11 @@ Each iteration, read top to bottom in :meth:`Trainer.iteration`: collect ``rollo
 every env (the teacher's pi_T recorded beside each agent-step), compute advantages, then
 ``epochs`` passes of ``minibatches`` minibatches of the full loss and, with ``distill_epochs``,
 that many actor-only passes of KL alone over the labelled agent-steps (its own optimiser, its step
-size scaled by lambda_t / lambda_0). Episodes that hit ``max_steps`` are treated as ended (no
-bootstrap through a time limit), as in CleanRL.
+size scaled by lambda_t / lambda_0). With ``jump_start`` (Jump-Start RL, Uchendu et al. 2023) the
+teacher acts for the first h steps of every episode, h shrinking to 0: those agent-steps count as
+env steps and train the KL term, not the PPO losses (they are not the student's actions), and an
+episode the teacher took part in is left out of the training success and return. Episodes that
+hit ``max_steps`` are treated as ended (no bootstrap through a time limit), as in CleanRL.
 """
 
 from __future__ import annotations
@@ -115,7 +118,8 @@ class Trainer:
         self.obs: list[dict] = []
         self.ep_return = np.zeros(config.num_envs)
         self.ep_length = np.zeros(config.num_envs, dtype=np.int64)
-        self.finished: list[tuple[float, int, bool]] = []
+        self.jumped = np.zeros(config.num_envs, dtype=bool)  # the teacher acted in the episode (jump start)
+        self.finished: list[tuple[float, int, bool, bool]] = []
         #: per env: the current episode's reset seed and actions so far (resuming replays them)
         self.history: list[tuple[int, list[dict[str, int]]]] = [(0, [])] * config.num_envs
         for e in range(config.num_envs):
@@ -132,7 +136,7 @@ class Trainer:
             return True
         if self.teacher is None:
             return False
-        return self.config.schedule == "adaptive" or self._coef() > 0
+        return self.config.schedule == "adaptive" or self._coef() > 0 or self._jump_horizon() > 0
 
     def _reset(self, e: int) -> None:
         seed = episode_seed(self.config.seed, self.episodes_started)
@@ -147,7 +151,7 @@ class Trainer:
             self.trackers[e].reset(obs)
         if self.hidden is not None:
             self.hidden[e * self.n_agents:(e + 1) * self.n_agents] = 0.0
-        self.ep_return[e], self.ep_length[e] = 0.0, 0
+        self.ep_return[e], self.ep_length[e], self.jumped[e] = 0.0, 0, False
 
     def _inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Actor input, critic input and alive mask of every agent of every env: [envs x agents, ...]."""
@@ -176,6 +180,14 @@ class Trainer:
             return self.plateau.coef
         return schedules.linear(self.env_steps, cfg.teacher_coef, cfg.anneal_steps)
 
+    def _jump_horizon(self) -> int:
+        """Jump-Start RL's h: the teacher acts for the first h steps of an episode, h falling
+        linearly from ``jump_start`` to 0 at ``anneal_steps``."""
+        cfg = self.config
+        if self.teacher is None or cfg.jump_start == 0 or self.env_steps >= cfg.anneal_steps:
+            return 0
+        return math.ceil(cfg.jump_start * (1.0 - self.env_steps / cfg.anneal_steps))
+
     def _teacher_alone_return(self) -> float:
         """The teacher's mean return acting alone (sampled pi_T) on training's evaluation seeds."""
         assert self.teacher is not None
@@ -190,11 +202,12 @@ class Trainer:
         cfg = self.config
         started = time.perf_counter()
         T, B = cfg.rollout_steps, cfg.num_envs * self.n_agents
-        coef = self._coef()
+        coef, horizon = self._coef(), self._jump_horizon()
         tracking = self._tracking
         buf_actor = np.zeros((T, B, self.actor_input.dim), np.float32)
         buf_critic = np.zeros((T, B, self.critic_input.dim), np.float32)
         buf = {k: np.zeros((T, B), np.float32) for k in ("act", "logp", "val", "rew", "done", "alive", "has_t")}
+        buf["own"] = np.ones((T, B), np.float32)  # 0 where the teacher acted (jump start)
         buf_teacher = np.zeros((T, B, N_ACTIONS), np.float32)
         buf_hidden = torch.zeros(T, B, self.hidden.shape[1]) if self.hidden is not None else None
         hits = asked = 0
@@ -216,16 +229,21 @@ class Trainer:
             acts = actions.numpy()
             for e, env in enumerate(self.envs):
                 live = list(env.agents)
-                if coef > 0 and self.teacher is not None:
+                lead = self.ep_length[e] < horizon  # the teacher acts (where it has a label)
+                if (coef > 0 or lead) and self.teacher is not None:
                     tracker = self.trackers[e]
                     for name in live:
-                        a = env.agent_index[name]
+                        i = e * self.n_agents + env.agent_index[name]
                         asked += 1
-                        probs = self.teacher.distribution(tracker, a)
+                        probs = self.teacher.distribution(tracker, env.agent_index[name])
                         if probs is not None:
                             hits += 1
-                            buf_teacher[t, e * self.n_agents + a] = probs
-                            buf["has_t"][t, e * self.n_agents + a] = 1.0
+                            buf_teacher[t, i] = probs
+                            buf["has_t"][t, i] = 1.0
+                            if lead:
+                                acts[i] = int(torch.multinomial(torch.from_numpy(probs), 1))
+                                buf["act"][t, i], buf["own"][t, i] = acts[i], 0.0
+                                self.jumped[e] = True
                         elif self._refresher is not None:
                             self._refresher.missed(tracker)
                 step_actions = {name: int(acts[e * self.n_agents + env.agent_index[name]]) for name in live}
@@ -240,7 +258,8 @@ class Trainer:
                 if not env.agents:
                     buf["done"][t, e * self.n_agents:(e + 1) * self.n_agents] = 1.0
                     success = bool(next(iter(infos.values()))["success"]) if infos else False
-                    self.finished.append((float(self.ep_return[e]), int(self.ep_length[e]), success))
+                    self.finished.append((float(self.ep_return[e]), int(self.ep_length[e]), success,
+                                          bool(self.jumped[e])))
                     self._reset(e)
                 elif tracking:
                     self.trackers[e].update(obs)
@@ -250,12 +269,13 @@ class Trainer:
             last_value = self.value_norm.denormalise(self.critic(torch.from_numpy(last_critic)))
         tensors = {k: torch.from_numpy(v) for k, v in buf.items()}
         adv, returns = gae(tensors["rew"], tensors["val"], tensors["done"], last_value, cfg.gamma, cfg.gae_lambda)
-        self.value_norm.update(returns[tensors["alive"] > 0])
+        self.value_norm.update(returns[(tensors["alive"] > 0) & (tensors["own"] > 0)])
         new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and coef > 0 else 0
         stats = self._update(torch.from_numpy(buf_actor), torch.from_numpy(buf_critic), tensors, adv, returns,
                              torch.from_numpy(buf_teacher), coef, buf_hidden)
         self.iteration_done += 1
-        episodes, self.finished = self.finished, []
+        teacher_acted = float(1.0 - buf["own"][buf["alive"] > 0].mean()) if horizon > 0 else 0.0
+        episodes, self.finished = [ep[:3] for ep in self.finished if not ep[3]], []  # the student's own
         mean_return = float(np.mean([r for r, *_ in episodes])) if episodes else math.nan
         if episodes:
             self.student_return.update(mean_return, len(episodes))
@@ -267,7 +287,8 @@ class Trainer:
             "success_rate": float(np.mean([s for *_, s in episodes])) if episodes else math.nan,
             "mean_return": mean_return,
             "episode_length": float(np.mean([n for _, n, _ in episodes])) if episodes else math.nan,
-            "teacher_coef": coef, "label_hit_rate": hits / asked if asked else math.nan,
+            "teacher_coef": coef, "jump_start": horizon, "teacher_acted": teacher_acted,
+            "label_hit_rate": hits / asked if asked else math.nan,
             "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, "seconds": seconds,
             "teacher_return": self.teacher_return, **stats,
         }
@@ -282,10 +303,13 @@ class Trainer:
                  else _Rows(self.actor, flat(actor_in)[keep]))
         critic_in, teacher = flat(critic_in), flat(teacher)
         act, old_logp, old_val = flat(buf["act"]).long(), flat(buf["logp"]), flat(buf["val"])
-        has_t, adv, returns = flat(buf["has_t"]), flat(adv), flat(returns)
-        critic_in, teacher, act, old_logp, old_val, adv, returns, has_t = (
-            x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t))
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        has_t, adv, returns, own = flat(buf["has_t"]), flat(adv), flat(returns), flat(buf["own"])
+        critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own = (
+            x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own))
+        jumped = bool((own == 0).any())  # the teacher acted some steps: the PPO losses skip them
+        mine = adv[own > 0] if jumped else adv
+        if len(mine) > 1:  # (the teacher may have acted every step of the batch)
+            adv = (adv - mine.mean()) / (mine.std() + 1e-8)
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                   "clip_fraction", "kl_to_teacher", "advisor_weight")}
@@ -300,11 +324,21 @@ class Trainer:
                 else:
                     idx, logp_all = batch.log_probs(minibatch)
                 new_logp = logp_all.gather(1, act[idx, None]).squeeze(1)
+                weights = 1.0 - w if advisor else None
+                if jumped:  # a mean over the student's own steps
+                    mine = own[idx]
+                    mine = mine * (len(mine) / mine.sum().clamp_min(1.0))
+                    weights = mine if weights is None else weights * mine
                 policy_loss, approx_kl, clip_frac = ppo_policy_loss(new_logp, old_logp[idx], adv[idx], cfg.clip,
-                                                                    1.0 - w if advisor else None)
+                                                                    weights)
                 entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
                 values = self.critic(critic_in[idx])
-                value_loss = clipped_value_loss(values, old_val_n[idx], returns_n[idx], cfg.clip, cfg.huber_delta)
+                if jumped:
+                    values, value_idx = values[own[idx] > 0], idx[own[idx] > 0]
+                else:
+                    value_idx = idx
+                value_loss = (clipped_value_loss(values, old_val_n[value_idx], returns_n[value_idx], cfg.clip,
+                                                 cfg.huber_delta) if len(value_idx) else values.sum() * 0.0)
                 kl = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
                 imitation = kl
                 if advisor:  # the main head imitates where the auxiliary one can; the auxiliary always
@@ -389,7 +423,8 @@ class Trainer:
         """What resuming needs besides the networks: each env's episode so far (its reset seed and
         actions: the envs are deterministic, so replaying them restores the exact state)."""
         blob = {"episodes_started": self.episodes_started, "history": self.history,
-                "ep_return": self.ep_return.tolist(), "ep_length": self.ep_length.tolist()}
+                "ep_return": self.ep_return.tolist(), "ep_length": self.ep_length.tolist(),
+                "jumped": self.jumped.tolist()}
         atomic_write_bytes(path, json.dumps(blob).encode())
 
     def load(self, run: Path) -> None:
@@ -423,6 +458,7 @@ class Trainer:
         self.episodes_started = extra["episodes_started"]
         self.ep_return = np.asarray(extra["ep_return"], dtype=np.float64)
         self.ep_length = np.asarray(extra["ep_length"], dtype=np.int64)
+        self.jumped = np.asarray(extra.get("jumped", [False] * len(self.envs)), dtype=bool)
 
 
 class _Rows:
@@ -535,7 +571,8 @@ class _Refresher:
 
 
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",
-                  "kl_to_teacher", "kl_after_distill", "advisor_weight", "teacher_coef", "teacher_return",
+                  "kl_to_teacher", "kl_after_distill", "advisor_weight", "teacher_coef", "jump_start",
+                  "teacher_acted", "teacher_return",
                   "label_hit_rate", "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
                   "clip_fraction", "eval_success_rate", "eval_mean_return", "eval_episode_length")
 
