@@ -37,6 +37,8 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("4-shot, length-normalised, calibrated on N/A", "kshot", True, 1, {"calibrate": "na"}),
     ("4-shot, length-normalised, calibrated on the premise", "kshot", True, 1, {"calibrate": "premise"}),
     ("4-shot, length-normalised, options side by side", "kshot", True, 1, {"batch_options": True}),
+    ("4-shot, length-normalised, debate as plans", "kshot", True, 1, {"debate": "plans"}),
+    ("4-shot, length-normalised, debate as distributions", "kshot", True, 1, {"debate": "distribution"}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )
@@ -96,7 +98,7 @@ def main() -> None:
         template = load_template(template_name)
         started = time.perf_counter()
         per_round: dict[int, dict] = {1: {}, 2: {}}
-        per_env: dict[str, dict] = {}
+        per_env: dict[int, dict[str, dict]] = {1: {}, 2: {}}
         for env, _dataset, task, items in work:
             config = LabelConfig(data=tmp, rounds=2, length_norm=length_norm, order_average=order_average, **other)
             spec = make_spec(config, template, backend.name, backend.sha256)
@@ -105,13 +107,13 @@ def main() -> None:
                 result = teacher.label(cid, texts, opts)
                 for lab in result.labels:
                     per_round[lab.round][(cid, lab.agent)] = (lab.options, lab.probs)
-                    per_env.setdefault(env, {})[(cid, lab.agent)] = (lab.options, lab.probs)
+                    per_env[lab.round].setdefault(env, {})[(cid, lab.agent)] = (lab.options, lab.probs)
         mean = {k: (per_round[1][k][0], aggregate([per_round[1][k][1], per_round[2][k][1]], "mean"))
                 for k in per_round[1]}
         row = {"round 1": vars(agreement(per_round[1], targets)), "round 2": vars(agreement(per_round[2], targets)),
                "mean of rounds": vars(agreement(mean, targets)),
-               "per env (round 1)": {env: vars(agreement({k: v for k, v in per_round[1].items() if k in d},
-                                                         targets)) for env, d in per_env.items()},
+               **{f"per env (round {r})": {env: vars(agreement(d, targets)) for env, d in per_env[r].items()}
+                  for r in (1, 2)},
                "seconds": time.perf_counter() - started}
         results["styles"][label] = row
         print(f"{label:<44} top-1 {row['round 1']['top1']:.3f} / {row['round 2']['top1']:.3f} / "

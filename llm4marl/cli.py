@@ -208,6 +208,10 @@ def label(
     calibrate: Annotated[str, typer.Option(
         help="score: subtract each option's value on a content-free observation: none | na (\"N/A\") | "
              "premise (\"You are agent i.\").")] = "none",
+    debate: Annotated[str, typer.Option(
+        help="How a debate round tells an agent the others' last choices: performs (\"Agent 2 performs open red "
+             "door.\", the paper's) | plans (\"Agent 2 is going to open the red door.\") | distribution "
+             "(\"Agent 2 is likely to open the red door (60 %) or explore (30 %).\").")] = "performs",
     samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
     temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,
     max_retries: Annotated[int, typer.Option(help="sample: extra asks after an invalid reply.")] = 3,
@@ -232,7 +236,8 @@ def label(
 
     config = LabelConfig(data=data, model=model, backend=backend, base_url=base_url, model_name=model_name,
                          prompt=prompt, mode=mode, rounds=rounds, aggregate=aggregate, length_norm=length_norm,
-                         order_average=order_average, batch_options=batch_options, calibrate=calibrate, samples=samples,
+                         order_average=order_average, batch_options=batch_options, calibrate=calibrate, debate=debate,
+                         samples=samples,
                          temperature=temperature,
                          max_retries=max_retries, seed=seed, shard=parse_shard(shard), n_ctx=n_ctx,
                          threads=threads, limit=limit, concurrency=concurrency, ray=ray, workers=workers)

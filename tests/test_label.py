@@ -279,3 +279,38 @@ def test_bad_inputs_are_clear_errors(tiny, tmp_path, llm):
     bad_part.write_bytes(b"garbage")
     with pytest.raises(UserError, match=f"part {bad_part} is corrupt"):
         label(LabelConfig(data=corrupt))
+
+
+def test_debate_in_plans_and_distributions_is_stored_and_reused(tiny, tmp_path, llm):
+    """--debate plans | distribution: round 2 prompts say the others' round-1 choice as a plan, or
+    their distribution; each is a teacher of its own; and every prompt a label run asked is rebuilt
+    from the store (what a resumed run or a refresh reuses) without asking the LLM again."""
+    from llm4marl.pipeline.label import make_spec, stored_answers
+    from llm4marl.pipeline.teacher import label_in_rounds
+
+    contexts = distinct_contexts(Dataset.open(tiny))
+    ids = set()
+    for style, said in (("plans", "Agent 2 is going to "), ("distribution", "Agent 2 is likely to ")):
+        data = _copy(tiny, tmp_path, style)
+        result = label(LabelConfig(data=data, rounds=2, debate=style), backend=llm)
+        ids.add(result.teacher_id)
+        prompts = [p for (p,) in duckdb.sql(f"""select prompt from '{data}/transcripts/*.parquet'
+                                                where round = 2 and agent = 0""").fetchall()]
+        assert prompts and all(said in p for p in prompts) and not any("performs" in p for p in prompts)
+        if style == "distribution":
+            assert all(" %)" in p for p in prompts)
+        dataset = Dataset.open(data)
+        template = load_template("kshot")
+        spec = make_spec(LabelConfig(data=data, rounds=2, debate=style), template, llm.name, llm.sha256)
+        assert spec.teacher_id == result.teacher_id
+        memory = stored_answers(dataset, spec)
+
+        def ask_nothing(asks):
+            assert not asks, f"asked the LLM again: {asks[0]}"
+            return []
+
+        items = [(cid, list(texts), [tuple(o) for o in opts]) for cid, (texts, opts) in contexts.items()]
+        again = label_in_rounds(spec, items, ask_nothing, memory)
+        rebuilt = sorted((c.context_id, lab.agent, lab.round, list(lab.probs)) for c in again for lab in c.labels)
+        assert rebuilt == [(cid, a, r, list(probs)) for cid, a, r, _, probs, _ in _labels(data)]
+    assert len(ids) == 2

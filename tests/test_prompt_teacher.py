@@ -19,7 +19,7 @@ OPTS = ("explore", "go to red door", "open red door", "pick up blue key", "wait"
 def test_builtin_templates_render(name):
     template = load_template(name)
     text = template.render(task_for("redbluedoors", {}), "You are agent 2. Agent 2 sees a closed red door, "
-                           "and holds nothing.", 1, OPTS, debate_lines({0: "open red door"}, 1))
+                           "and holds nothing.", 1, OPTS, debate_lines({0: (OPTS, [0.1, 0.2, 0.5, 0.1, 0.1])}, 1))
     assert "Agent 1 performs open red door.\n" in text
     assert "You are agent 2. Agent 2 sees a closed red door" in text and "$" not in text
     assert len(template.sha256) == 64
@@ -75,8 +75,13 @@ def test_teacher_id_changes_with_every_setting():
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, mode="sample").teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, batch_options=True).teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="na").teacher_id,
-           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="premise").teacher_id}
-    assert len(ids) == 7 and all(len(i) == 12 for i in ids)
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="premise").teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="plans").teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="distribution").teacher_id}
+    assert len(ids) == 9 and all(len(i) == 12 for i in ids)
+    assert TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="performs").teacher_id == base.teacher_id
+    with pytest.raises(UserError, match="unknown --debate 'argue'"):
+        TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="argue").check()
     with pytest.raises(UserError, match="unknown --calibrate 'pmi'"):
         TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="pmi").check()
     assert call_seed(0, "ab", 0, 1, 2) == call_seed(0, "ab", 0, 1, 2) != call_seed(0, "ab", 1, 1, 2)
@@ -109,3 +114,19 @@ def test_agreement_on_a_hand_made_case():
     assert base["always explore"].top1 == pytest.approx(1 / 3)
     assert base["uniform"].mean_p == pytest.approx(0.5) and base["uniform"].top1 == pytest.approx(0.5)
     assert base["text-only ceiling"].top1 == pytest.approx((0.75 + 1 + 1) / 3)
+
+
+def test_debate_lines_say_the_others_choices_in_three_styles():
+    said = {0: (OPTS, [0.05, 0.25, 0.6, 0.0, 0.1]), 1: (("explore", "wait"), [0.5, 0.5]), 2: (("wait",), [1.0])}
+    assert debate_lines(said, 1) == "Agent 1 performs open red door.\nAgent 3 performs wait.\n"
+    assert debate_lines(said, 0, "plans") == "Agent 2 is going to explore.\nAgent 3 is going to wait.\n"
+    assert debate_lines(said, 2, "plans") == ("Agent 1 is going to open the red door.\n"
+                                              "Agent 2 is going to explore.\n")  # ties: the first option
+    assert debate_lines(said, 1, "distribution") == (
+        "Agent 1 is likely to open the red door (60 %), go to the red door (30 %) or wait (10 %).\n"
+        "Agent 3 is likely to wait (100 %).\n")
+    assert debate_lines({0: (OPTS, [0.2] * 5)}, 1, "distribution") == (
+        "Agent 1 is likely to explore (20 %), go to the red door (20 %) or open the red door (20 %).\n")
+    assert debate_lines(said, 0, "plans") != debate_lines(said, 0)
+    with pytest.raises(UserError, match="unknown --debate"):
+        debate_lines(said, 0, "argue")

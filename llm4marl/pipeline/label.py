@@ -72,6 +72,7 @@ class LabelConfig:
     order_average: int = 1
     batch_options: bool = False      # score: decode a prompt's options side by side (faster; own numerics)
     calibrate: str = "none"          # score: none | na | premise (content-free calibration, issue 14)
+    debate: str = "performs"         # debate rounds say the others' choices as: performs | plans | distribution
     samples: int = 10
     temperature: float = 1.0
     max_retries: int = 3
@@ -204,7 +205,7 @@ def make_spec(config: LabelConfig, template: Template, model: str, model_sha256:
                        length_norm=config.length_norm, order_average=config.order_average,
                        samples=config.samples, temperature=config.temperature, max_retries=config.max_retries,
                        max_tokens=config.max_tokens, seed=config.seed, batch_options=config.batch_options,
-                       calibrate=config.calibrate)
+                       calibrate=config.calibrate, debate=config.debate)
     spec.check()
     return spec
 
@@ -336,15 +337,15 @@ def stored_answers(dataset: Dataset, spec: TeacherSpec) -> dict[AnswerKey, list[
     for path in dataset.part_paths(LABELS):
         m = LABEL_PART_RE.match(path.name)
         if m and m["teacher"] == tid:
-            for row in pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs", "choice",
+            for row in pq.read_table(path, columns=["context_id", "agent", "round", "options", "probs",
                                                     "text"]).to_pylist():
                 rows.setdefault(row["context_id"], []).append(row)
     answers = {}
     for cid, context in rows.items():
-        choices = {(r["round"], r["agent"]): r["choice"] for r in context}
+        said = {(r["round"], r["agent"]): (tuple(r["options"]), list(r["probs"])) for r in context}
         for r in context:
-            previous = {a: c for (round_, a), c in choices.items() if round_ == r["round"] - 1}
-            debate = debate_lines(previous, r["agent"]) if r["round"] > 1 else ""
+            previous = {a: c for (round_, a), c in said.items() if round_ == r["round"] - 1}
+            debate = debate_lines(previous, r["agent"], spec.debate) if r["round"] > 1 else ""
             ask = Ask(cid, r["agent"], r["round"], r["text"], tuple(r["options"]), debate)
             answers[answer_key(spec, ask)] = list(r["probs"])
     return answers
@@ -463,7 +464,11 @@ def _check_prompt_lengths(teacher: Teacher, contexts: dict, todo: list[str], spe
                   key=lambda ca: len(contexts[ca[0]][0][ca[1]]) + len(", ".join(contexts[ca[0]][1][ca[1]])))
     cid, agent = longest
     texts, options = contexts[cid]
-    debate = "".join(f"Agent {j + 1} performs {max(options[j], key=len)}.\n" for j in range(len(texts)) if j != agent)
+    said = {}  # a generous guess at the debate: each other agent's three longest options said
+    for j in range(len(texts)):
+        top = tuple(sorted(options[j], key=len, reverse=True)[:3])
+        said[j] = (top, [0.4, 0.3, 0.3][: len(top)])
+    debate = debate_lines(said, agent, spec.debate)
     prompt = teacher.prompt(texts[agent], agent, options[agent], debate if spec.rounds > 1 else "")
     extra = max(len(o) for o in options[agent]) // 2 + 4 + teacher.template.reasoning_tokens + \
         (spec.max_tokens if spec.mode == "sample" else 0)

@@ -16,7 +16,8 @@ A template file is a small header, a ``---`` line, then the body::
 
 Placeholders: ``$task`` (the env's task in one or two sentences), ``$observation`` (the agent's text
 c(s)), ``$agent`` (its number, from 1), ``$options`` (its admissible options, comma separated),
-``$debate`` (in debate rounds, one line "Agent j performs X." per other agent; empty in round 1).
+``$debate`` (in debate rounds, one line per other agent saying what it chose in the round before, in
+the style of :data:`DEBATES`; empty in round 1).
 The body ends where the model writes: right after the answer cue, or, with ``reasoning_tokens``,
 where its reasoning starts. The sha256 of the file's bytes identifies the template in every label.
 """
@@ -31,6 +32,8 @@ from importlib import resources
 from pathlib import Path
 
 from llm4marl.errors import UserError
+from llm4marl.pipeline.options import parse
+from llm4marl.pipeline.text import object_name
 
 BUILTIN = ("kshot", "zeroshot", "options", "cot")
 PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate"})
@@ -75,9 +78,42 @@ class Template:
             debate=debate)
 
 
-def debate_lines(choices: dict[int, str], me: int) -> str:
-    """The debate preface of agent ``me``: "Agent j performs X." for every other agent j."""
-    return "".join(f"Agent {j + 1} performs {x}.\n" for j, x in sorted(choices.items()) if j != me)
+#: How a debate round tells an agent what the others chose in the round before (``label --debate``):
+#: ``performs`` "Agent 2 performs open red door." (the paper's MAD: its most probable option, as an
+#: act); ``plans`` "Agent 2 is going to open the red door." (the same choice, as a plan, in words);
+#: ``distribution`` "Agent 2 is likely to open the red door (60 %) or explore (30 %)." (its
+#: distribution: the options of at least 10 %, at most three, to the nearest 10 %).
+DEBATES = ("performs", "plans", "distribution")
+
+
+def plan_phrase(option: str) -> str:
+    """``"open red door"`` -> ``"open the red door"``; explore and wait stay as they are."""
+    o = parse(option)
+    return o.verb if o.target is None else f"{o.verb} the {object_name(*o.target)}"
+
+
+def debate_lines(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: int, style: str = "performs") -> str:
+    """The debate preface of agent ``me``: one line for every other agent j, from j's (options,
+    probabilities) of the round before, in ``style`` (one of :data:`DEBATES`)."""
+    lines = []
+    for j, (options, probs) in sorted(previous.items()):
+        if j == me:
+            continue
+        best = options[int(max(range(len(probs)), key=lambda i: (probs[i], -i)))]
+        if style == "performs":
+            lines.append(f"Agent {j + 1} performs {best}.")
+        elif style == "plans":
+            lines.append(f"Agent {j + 1} is going to {plan_phrase(best)}.")
+        elif style == "distribution":
+            ranked = sorted(range(len(probs)), key=lambda i: (-probs[i], i))[:3]
+            tens = {i: int(probs[i] * 10 + 0.5) for i in ranked}  # to the nearest 10 %, halves up
+            parts = [f"{plan_phrase(options[i])} ({tens[i] * 10} %)" for i in ranked if tens[i] >= 1] or \
+                [f"{plan_phrase(best)} ({int(probs[ranked[0]] * 100 + 0.5)} %)"]
+            said = parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
+            lines.append(f"Agent {j + 1} is likely to {said}.")
+        else:
+            raise UserError(f"unknown --debate {style!r}; choose {', '.join(DEBATES)}.")
+    return "".join(line + "\n" for line in lines)
 
 
 def parse_template(text: str, source: str) -> Template:

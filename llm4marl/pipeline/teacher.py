@@ -23,9 +23,12 @@ situations can be answered at once, which is how ``label --ray`` spreads them ov
 memory of answers; one situation at a time is the in-process path. Labels and transcripts are the
 same either way.
 
-Debate: in round r > 1 agent i's prompt carries "Agent j performs X." for every other agent j, X being
-j's most probable option in round r - 1. Every round is kept; ``aggregate`` (last | mean) says which
-distribution the teacher is (the mean over rounds is the voting baseline debate must beat).
+Debate: in round r > 1 agent i's prompt carries a line for every other agent j saying what j chose in
+round r - 1: "Agent j performs X." (``debate = "performs"``, the paper's MAD: X is j's most probable
+option), "Agent j is going to X." (``plans``: the same choice as a plan) or "Agent j is likely to X
+(60 %) or Y (30 %)." (``distribution``: j's distribution, not only its argmax). Every round is
+kept; ``aggregate`` (last | mean) says which distribution the teacher is (the mean over rounds is
+the voting baseline debate must beat).
 """
 
 from __future__ import annotations
@@ -41,13 +44,13 @@ import numpy as np
 
 from llm4marl.errors import UserError
 from llm4marl.pipeline.backends import Backend, Scores
-from llm4marl.pipeline.prompt import CLOSE, Template, debate_lines, parse_reply
+from llm4marl.pipeline.prompt import CLOSE, DEBATES, Template, debate_lines, parse_reply
 
 MODES = ("score", "sample")
 AGGREGATES = ("last", "mean", "first")  # first: round 1 alone, i.e. the same teacher without debate
 CALIBRATIONS = ("none", "na", "premise")
 #: TeacherSpec fields added after labels were published, with the value they had implicitly before
-LATER_SETTINGS: dict[str, Any] = {"batch_options": False, "calibrate": "none"}
+LATER_SETTINGS: dict[str, Any] = {"batch_options": False, "calibrate": "none", "debate": "performs"}
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,7 @@ class TeacherSpec:
     seed: int = 0
     batch_options: bool = False  # score: a prompt's options decoded side by side (LlamaCppBackend)
     calibrate: str = "none"      # score: none | na | premise (content-free input; see Teacher._content_free)
+    debate: str = "performs"     # how round r tells an agent the others' round r - 1: performs | plans | distribution
 
     @property
     def teacher_id(self) -> str:
@@ -91,6 +95,8 @@ class TeacherSpec:
             raise UserError("--batch-options is a setting of score mode; drop it with --mode sample.")
         if self.calibrate not in CALIBRATIONS:
             raise UserError(f"unknown --calibrate {self.calibrate!r}; choose {', '.join(CALIBRATIONS)}.")
+        if self.debate not in DEBATES:
+            raise UserError(f"unknown --debate {self.debate!r}; choose {', '.join(DEBATES)}.")
         if self.calibrate != "none" and self.mode != "score":
             raise UserError("--calibrate is a setting of score mode; drop it with --mode sample.")
 
@@ -313,9 +319,10 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
     at once. An answer's calls belong to the first situation, in order, that asked it; the others
     count it as reused, as when situations are labelled one after another with one memory."""
     outs = [ContextLabel(cid) for cid, _, _ in items]
-    previous: list[dict[int, str]] = [{} for _ in items]
+    previous: list[dict[int, tuple[tuple[str, ...], list[float]]]] = [{} for _ in items]  # agent -> round r - 1
     for round_ in range(1, spec.rounds + 1):
-        asks = [[Ask(cid, agent, round_, text, tuple(opts), debate_lines(previous[i], agent) if round_ > 1 else "")
+        asks = [[Ask(cid, agent, round_, text, tuple(opts),
+                     debate_lines(previous[i], agent, spec.debate) if round_ > 1 else "")
                  for agent, (text, opts) in enumerate(zip(texts, options, strict=True))]
                 for i, (cid, texts, options) in enumerate(items)]
         todo: dict[AnswerKey, Ask] = {}
@@ -326,7 +333,7 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
                     todo[key] = ask
         fresh = dict(zip(todo, answer_all(list(todo.values())), strict=True))
         for i, row in enumerate(asks):
-            current: dict[int, str] = {}
+            current: dict[int, tuple[tuple[str, ...], list[float]]] = {}
             for ask in row:
                 key = answer_key(spec, ask)
                 got = fresh.pop(key, None)  # popped: only its first asker gets the calls
@@ -340,7 +347,7 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
                     outs[i].reused += 1
                 label = AgentLabel(ask.agent, round_, ask.options, probs, valid)
                 outs[i].labels.append(label)
-                current[ask.agent] = label.choice
+                current[ask.agent] = (ask.options, probs)
             previous[i] = current
     return outs
 
