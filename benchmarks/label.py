@@ -13,9 +13,13 @@ With the embedded model, in one process:
 - HTTP: score mode through ``llm4marl serve`` (a separate process, the same threads) against
   in-process, per label, alternately (goal <= 1.3); ``--concurrency`` 1 against 4 on that server;
 - Ray: ``--ray local`` with 2 workers x 1 thread against in-process with 2 threads on the same
-  situations (throughput, goal >= 0.9), and Ray's start-up (``ray.init`` to shutdown, no work).
+  situations of LockedHallway-2Rooms (many distinct prompts: RedBlueDoors' few make any job there
+  mostly fixed cost), the whole job's throughput (goal >= 0.9); both again on a quarter of the
+  situations, so that the difference of the two sizes gives each one's marginal throughput (what a
+  longer job approaches) and Ray's fixed cost per run; and Ray's start-up alone (``ray.init`` to
+  shutdown, no work).
 
-    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http] [--no-ray]
+    python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http] [--no-ray | --only-ray]
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import duckdb
@@ -98,24 +103,28 @@ def main() -> None:
     parser.add_argument("--reuse-contexts", type=int, default=60)
     parser.add_argument("--no-http", action="store_true", help="skip the served-model figures")
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
-    parser.add_argument("--ray-contexts", type=int, default=24, help="situations of the Ray comparison")
+    parser.add_argument("--only-ray", action="store_true", help="only the Ray figures")
+    parser.add_argument("--ray-contexts", type=int, default=96, help="situations of the Ray comparison")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp())
-    base = tmp / "base"
+    base, hallway = tmp / "base", tmp / "hallway"
     collect(CollectConfig(env="RedBlueDoors-6x6", out=base, episodes=20, policy="skills", seed=7))
     backend = LlamaCppBackend()
     backend.score("warm up", [" a", " b"])
 
-    def run(name: str, **kw) -> tuple[float, int, Path]:
+    def run(name: str, source: Path = base, **kw) -> tuple[float, int, Path]:
         data = tmp / name
         shutil.rmtree(data, ignore_errors=True)
-        shutil.copytree(base, data)
+        shutil.copytree(source, data)
         kw = {"limit": args.contexts, **kw}
         result = label(LabelConfig(data=data, **kw),
                        backend=None if kw.get("backend") == "openai" or kw.get("ray") else backend)
         n = duckdb.sql(f"select count(*) from '{data}/labels/*.parquet'").fetchall()[0][0]
         return result.seconds, n, data
 
+    if args.only_ray:
+        ray_figures(args, run, hallway)
+        return
     ratios, per_label, raw_per_label, side_ratios = [], [], [], []
     for r in range(args.repeats):  # ours, raw, side by side, alternately: machine noise hits them alike
         ours, n, data = run(f"score{r}", rounds=1)
@@ -149,18 +158,6 @@ def main() -> None:
         finally:
             proc.terminate()
             proc.wait(timeout=30)
-    on_ray = []
-    if not args.no_ray:
-        import ray
-
-        t = time.perf_counter()
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        ray.shutdown()
-        startup = time.perf_counter() - t
-        for r in range(args.repeats):  # in-process (2 threads) then Ray (2 x 1), alternately
-            local, n_local, _ = run(f"ray-local{r}", rounds=1, limit=args.ray_contexts)
-            distributed, n_ray, _ = run(f"ray{r}", rounds=1, limit=args.ray_contexts, ray="local", workers=2)
-            on_ray.append(((local / n_local) / (distributed / n_ray), local / n_local, distributed / n_ray))
     print(f"{args.contexts} contexts of RedBlueDoors-6x6, embedded {backend.name}, {backend.n_threads} threads")
     print(f"score mode       {min(per_label):.3f} s per (agent, round) label (every label asked: see reuse)")
     print(f"raw llama.cpp    {min(raw_per_label):.3f} s for the same tokens ({tokens / n:.0f} tokens per label)")
@@ -180,13 +177,38 @@ def main() -> None:
               f"{best[0]:.2f}x (runs: {', '.join(f'{h[0]:.2f}' for h in http)}; goal <= 1.3)")
         print(f"--concurrency 4  {best[3]:.3f} s per label against one server: {best[2] / best[3]:.2f}x the "
               f"throughput of 1 (runs: {', '.join(f'{h[2] / h[3]:.2f}' for h in http)})")
-    if on_ray:
-        best = max(on_ray)
-        print(f"Ray 2 x 1 thread {best[2]:.3f} s per label over {args.ray_contexts} situations (start-up and model "
-              f"loads included), in-process 2 threads {best[1]:.3f}: {best[0]:.2f}x the throughput "
-              f"(runs: {', '.join(f'{x[0]:.2f}' for x in on_ray)}; goal >= 0.9)")
-        print(f"Ray start-up     {startup:.1f} s (ray.init to shutdown, local, 2 CPUs)")
+    if not args.no_ray:
+        ray_figures(args, run, hallway)
 
+
+def ray_figures(args: argparse.Namespace, run: Callable[..., tuple[float, int, Path]], hallway: Path) -> None:
+    import ray
+
+    collect(CollectConfig(env="LockedHallway-2Rooms", out=hallway, episodes=10, policy="skills", seed=7))
+    t = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.shutdown()
+    startup = time.perf_counter() - t
+    big, small = args.ray_contexts, max(1, args.ray_contexts // 4)
+    runs = []
+    for r in range(args.repeats):  # in-process (2 threads) then Ray (2 x 1), alternately, two sizes
+        times = {}
+        for size in (big, small):
+            times["local", size] = run(f"ray-local{r}-{size}", hallway, rounds=1, limit=size)[:2]
+            times["ray", size] = run(f"ray{r}-{size}", hallway, rounds=1, limit=size, ray="local", workers=2)[:2]
+        (local, n), (distributed, _) = times["local", big], times["ray", big]
+        (local_s, n_s), (distributed_s, _) = times["local", small], times["ray", small]
+        per_label = (distributed - distributed_s) / (n - n_s)  # Ray's marginal seconds per label
+        runs.append((local / distributed, (local - local_s) / (distributed - distributed_s),
+                     distributed_s - n_s * per_label, local, distributed, n))
+    best = max(runs)
+    print(f"Ray 2 x 1 thread {best[4]:.0f} s for {best[5]} labels ({big} situations of LockedHallway-2Rooms, start-up "
+          f"and model loads included), in-process 2 threads {best[3]:.0f} s: {best[0]:.2f}x the throughput "
+          f"(runs: {', '.join(f'{x[0]:.2f}' for x in runs)}; goal >= 0.9)")
+    print(f"Ray marginal     {best[1]:.2f}x the in-process throughput beyond the first {small} situations "
+          f"(runs: {', '.join(f'{x[1]:.2f}' for x in runs)}); Ray's fixed cost per run ~{best[2]:.1f} s "
+          f"(runs: {', '.join(f'{x[2]:.1f}' for x in runs)}: start-up, actor pool, model loads)")
+    print(f"Ray start-up     {startup:.1f} s (ray.init to shutdown, local, 2 CPUs)")
 
 if __name__ == "__main__":
     main()
