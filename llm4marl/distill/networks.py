@@ -20,12 +20,18 @@ N_ACTIONS = 7
 _EYE = {k: np.eye(k, dtype=np.float32) for k in (N_TYPES, N_COLOURS, N_STATES, 4)}
 
 
+#: Every (type, colour, state) one-hot, row type * 24 + colour * 4 + state: one lookup per cell.
+_CELLS = np.concatenate([np.repeat(_EYE[N_TYPES], N_COLOURS * N_STATES, axis=0),
+                         np.tile(np.repeat(_EYE[N_COLOURS], N_STATES, axis=0), (N_TYPES, 1)),
+                         np.tile(_EYE[N_STATES], (N_TYPES * N_COLOURS, 1))], axis=1)
+
+
 def encode_cells(cells: np.ndarray) -> np.ndarray:
     """[..., 3] uint8 (type, colour, state) -> [..., CELL] float32 one-hot."""
-    t = np.minimum(cells[..., 0], N_TYPES - 1)
+    t = np.minimum(cells[..., 0], N_TYPES - 1).astype(np.intp)
     c = np.minimum(cells[..., 1], N_COLOURS - 1)
     s = np.minimum(cells[..., 2], N_STATES - 1)
-    return np.concatenate([_EYE[N_TYPES][t], _EYE[N_COLOURS][c], _EYE[N_STATES][s]], axis=-1)
+    return _CELLS[(t * N_COLOURS + c) * N_STATES + s]
 
 
 class CriticInput:

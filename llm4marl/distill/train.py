@@ -219,7 +219,7 @@ class Trainer:
                     logits, self.hidden = self.actor.step(torch.from_numpy(actor_in), self.hidden)
                 else:
                     logits = self.actor(torch.from_numpy(actor_in))
-                dist = torch.distributions.Categorical(logits=logits)
+                dist = torch.distributions.Categorical(logits=logits, validate_args=False)
                 actions = dist.sample()
                 logp = dist.log_prob(actions)
                 values = self.value_norm.denormalise(self.critic(torch.from_numpy(critic_in)))
@@ -488,41 +488,38 @@ class _Chunks:
     def __init__(self, actor: torch.nn.Module, x: torch.Tensor, hidden: torch.Tensor, done: torch.Tensor,
                  keep: torch.Tensor, length: int) -> None:
         T, B = x.shape[:2]
-        self.actor, self.x, self.hidden, self.length = actor, x, hidden, length
-        self.starts = torch.cat([torch.zeros(1, B), done[:-1]])  # an episode begins after a done
-        self.keep = keep.reshape(T, B)
+        self.actor, self.length = actor, length
         position = torch.cumsum(keep.long(), 0) - 1              # index among the alive agent-steps
-        self.position = torch.where(keep, position, -1).reshape(T, B)
-        t0, b = torch.meshgrid(torch.arange(0, T, length), torch.arange(B), indexing="ij")
-        self.t0, self.b = t0.reshape(-1), b.reshape(-1)          # one entry per chunk
+        position = torch.where(keep, position, -1).reshape(T, B)
+        starts = torch.cat([torch.zeros(1, B), done[:-1]])       # an episode begins after a done
+        # Chunk c = (i, b) holds steps i*L .. i*L+L-1 of agent-column b: laid out once as [L, chunks, ...],
+        # so a minibatch is one index along dim 1.
+        by_chunk = lambda v: v.reshape(T // length, length, B, *v.shape[2:]).transpose(0, 1).reshape(  # noqa: E731
+            length, (T // length) * B, *v.shape[2:])
+        self.x, self.starts, self.position = by_chunk(x), by_chunk(starts), by_chunk(position)
+        self.keep = self.position >= 0
+        self.hidden = hidden[::length].reshape(-1, hidden.shape[-1])  # at each chunk's first step
 
     def minibatches(self, k: int, among: torch.Tensor | None = None) -> list[torch.Tensor]:
         """``k`` random sets of chunks (those holding any agent-step of ``among``, if given)."""
-        chunks = torch.arange(len(self.t0))
+        chunks = torch.arange(self.x.shape[1])
         if among is not None:
             wanted = torch.zeros(int(self.keep.sum()), dtype=torch.bool)
             wanted[among] = True
-            steps = self.position[self._rows(chunks)]            # [L, C]
+            steps = self.position                                 # [L, C]
             hit = ((steps >= 0) & wanted[steps.clamp_min(0)]).any(0)
             chunks = chunks[hit]
         return list(chunks[torch.randperm(len(chunks))].chunk(k))
 
-    def _rows(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        t = self.t0[chunks][None, :] + torch.arange(self.length)[:, None]   # [L, C]
-        return t, self.b[chunks][None, :].expand_as(t)
-
     def log_probs(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        t, b = self._rows(chunks)
-        logits = self.actor.sequence(self.x[t, b], self.hidden[self.t0[chunks], self.b[chunks]], self.starts[t, b])
-        alive = self.keep[t, b]
-        return self.position[t, b][alive], torch.log_softmax(logits[alive], -1)
+        logits = self.actor.sequence(self.x[:, chunks], self.hidden[chunks], self.starts[:, chunks])
+        alive = self.keep[:, chunks]
+        return self.position[:, chunks][alive], torch.log_softmax(logits[alive], -1)
 
     def log_probs_with_aux(self, chunks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        t, b = self._rows(chunks)
-        logits, aux = self.actor.sequence_with_aux(self.x[t, b], self.hidden[self.t0[chunks], self.b[chunks]],
-                                                   self.starts[t, b])
-        alive = self.keep[t, b]
-        return self.position[t, b][alive], torch.log_softmax(logits[alive], -1), torch.log_softmax(aux[alive], -1)
+        logits, aux = self.actor.sequence_with_aux(self.x[:, chunks], self.hidden[chunks], self.starts[:, chunks])
+        alive = self.keep[:, chunks]
+        return self.position[:, chunks][alive], torch.log_softmax(logits[alive], -1), torch.log_softmax(aux[alive], -1)
 
 
 class _Refresher:
