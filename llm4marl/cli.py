@@ -193,7 +193,8 @@ def label(
     backend: Annotated[str, typer.Option(help="llama (in-process) | openai (an OpenAI-compatible server).")] = "llama",
     base_url: Annotated[str | None, typer.Option(help="openai: the server, e.g. http://127.0.0.1:8000")] = None,
     model_name: Annotated[str | None, typer.Option(help="openai: the served model id.")] = None,
-    prompt: Annotated[str, typer.Option(help="Template: kshot | zeroshot | options | cot, or a file.")] = "kshot",
+    prompt: Annotated[str, typer.Option(help="Template: kshot | zeroshot | options | cot | kshot-lockedhallway "
+                                        "(hand-written LockedHallway examples), or a file.")] = "kshot",
     mode: Annotated[str, typer.Option(help="score (exact option likelihoods) | sample (parse N replies).")] = "score",
     rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
     aggregate: Annotated[str, typer.Option(

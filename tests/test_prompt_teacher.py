@@ -9,13 +9,21 @@ import numpy as np
 import pytest
 
 from llm4marl.errors import UserError
-from llm4marl.pipeline.prompt import BUILTIN, debate_lines, load_template, parse_reply, parse_template, task_for
+from llm4marl.pipeline.prompt import (
+    BUILTIN,
+    FAMILY_TEMPLATES,
+    debate_lines,
+    load_template,
+    parse_reply,
+    parse_template,
+    task_for,
+)
 from llm4marl.pipeline.teacher import TeacherSpec, aggregate, call_seed, softmax
 
 OPTS = ("explore", "go to red door", "open red door", "pick up blue key", "wait")
 
 
-@pytest.mark.parametrize("name", BUILTIN)
+@pytest.mark.parametrize("name", BUILTIN + FAMILY_TEMPLATES)
 def test_builtin_templates_render(name):
     template = load_template(name)
     text = template.render(task_for("redbluedoors", {}), "You are agent 2. Agent 2 sees a closed red door, "

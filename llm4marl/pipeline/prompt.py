@@ -36,6 +36,9 @@ from llm4marl.pipeline.options import parse
 from llm4marl.pipeline.text import object_name
 
 BUILTIN = ("kshot", "zeroshot", "options", "cot")
+#: Built-in templates whose worked examples are of one env family, written by hand from its task
+#: sentence (prior knowledge, like the task sentence): measured better there only (README, teacher quality).
+FAMILY_TEMPLATES = ("kshot-lockedhallway",)
 PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate"})
 #: The terminator closing every option: "pick up" cannot take the mass of "pick up red key".
 CLOSE = "}"
@@ -152,13 +155,15 @@ def parse_template(text: str, source: str) -> Template:
 
 
 def load_template(name_or_path: str | Path) -> Template:
-    """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``) or a file."""
-    if str(name_or_path) in BUILTIN:
+    """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``, ``kshot-lockedhallway``)
+    or a file."""
+    if str(name_or_path) in BUILTIN + FAMILY_TEMPLATES:
         text = resources.files("llm4marl.pipeline.prompts").joinpath(f"{name_or_path}.txt").read_text()
         return parse_template(text, f"builtin:{name_or_path}")
     path = Path(name_or_path)
     if not path.is_file():
-        raise UserError(f"no prompt template {name_or_path!r}: not a built-in ({', '.join(BUILTIN)}) nor a file.")
+        raise UserError(f"no prompt template {name_or_path!r}: not a built-in "
+                        f"({', '.join(BUILTIN + FAMILY_TEMPLATES)}) nor a file.")
     return parse_template(path.read_text(), str(path))
 
 
