@@ -26,6 +26,7 @@ from llm4marl.pipeline.prompt import BUILTIN, load_template, task_for
 from llm4marl.pipeline.quality import agreement, baselines, oracle_targets
 from llm4marl.pipeline.teacher import Teacher, aggregate
 
+PROMPTS = Path(__file__).parent / "prompts"  # templates measured here, not built in
 ENVS = ("RedBlueDoors-6x6", "LockedHallway-2Rooms", "BlockedUnlockPickup", "SimpleDoorKey", "LavaDoorKey")
 #: (label, template, length_norm, order_average, other LabelConfig settings)
 STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
@@ -39,15 +40,19 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("4-shot, length-normalised, options side by side", "kshot", True, 1, {"batch_options": True}),
     ("4-shot, length-normalised, debate as plans", "kshot", True, 1, {"debate": "plans"}),
     ("4-shot, length-normalised, debate as distributions", "kshot", True, 1, {"debate": "distribution"}),
+    ("4-shot + debate examples (plans), length-normalised, debate as plans", str(PROMPTS / "kshot-debate-plans.txt"),
+     True, 1, {"debate": "plans"}),
+    ("4-shot + debate examples (performs), length-normalised", str(PROMPTS / "kshot-debate-performs.txt"), True, 1, {}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )
 
 
-def example_texts() -> set[str]:
-    """Observations written into the templates' worked examples (never evaluated)."""
+def example_texts(extra: list[str]) -> set[str]:
+    """Observations written into the worked examples of the built-in templates and of ``extra`` (never
+    evaluated)."""
     out = set()
-    for name in BUILTIN:
+    for name in (*BUILTIN, *extra):
         for line in load_template(name).body.splitlines():
             if line.startswith("Observation: You are agent"):
                 out.add(line.removeprefix("Observation: ").split(" What should")[0])
@@ -60,15 +65,17 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=1000, help="collect seed (another seed: fresh situations)")
     parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--envs", nargs="*", default=list(ENVS), help="envs to measure on (default: all five)")
     parser.add_argument("--styles", nargs="*", default=None, help="labels of STYLES to run (default: all)")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     args = parser.parse_args()
 
     backend = LlamaCppBackend(args.model)
-    examples = example_texts()
+    run = [style for style in STYLES if not args.styles or style[0] in args.styles]
+    examples = example_texts([template for _, template, *_ in run if template not in BUILTIN])
     work = []  # (env, dataset, task, [(cid, texts, options)])
     tmp = Path(tempfile.mkdtemp())
-    for env in ENVS:
+    for env in args.envs:
         out = tmp / env
         collect(CollectConfig(env=env, out=out, episodes=args.episodes, policy="skills", seed=args.seed))
         dataset = Dataset.open(out)
@@ -86,15 +93,13 @@ def main() -> None:
                 options[(cid, a)] = o
     keys = sorted(options)
     print(f"{len(keys)} (context, agent) pairs from {sum(len(w[3]) for w in work)} joint situations over "
-          f"{len(ENVS)} envs; model {backend.name}")
+          f"{len(args.envs)} envs; model {backend.name}")
 
     results: dict[str, dict] = {"baselines": {k: vars(v) for k, v in baselines(options, targets, keys).items()},
                                 "styles": {}, "pairs": len(keys), "model": backend.name}
     for name, v in results["baselines"].items():
         print(f"{name:<44} top-1 {v['top1']:.3f}   mean P(oracle) {v['mean_p']:.3f}")
-    for label, template_name, length_norm, order_average, other in STYLES:
-        if args.styles and label not in args.styles:
-            continue
+    for label, template_name, length_norm, order_average, other in run:
         template = load_template(template_name)
         started = time.perf_counter()
         per_round: dict[int, dict] = {1: {}, 2: {}}
