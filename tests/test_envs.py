@@ -220,3 +220,20 @@ def test_episode_ends_from_terminations_in_lockedhallway():
         steps += 1
     assert all(terms.values()) and not any(truncs.values())
     assert steps < env.world.max_steps and infos["agent_0"]["success"]
+
+
+def test_revisits_count_the_earlier_steps_at_the_same_cell_and_facing():
+    env = make("RedBlueDoors-6x6")
+    env.reset(seed=3)
+    assert env.revisits().tolist() == [0, 0]
+    left, right = 0, 1
+    seen = []
+    for _ in range(4):  # agent 0 turns on the spot back to where it started; agent 1 turns back and forth
+        env.step({"agent_0": left, "agent_1": right})
+        seen.append(env.revisits().tolist())
+        env.step({"agent_0": left, "agent_1": left})
+        seen.append(env.revisits().tolist())
+    assert [s[0] for s in seen] == [0, 0, 0, 1, 1, 1, 1, 2]
+    assert [s[1] for s in seen] == [0, 1, 1, 2, 2, 3, 3, 4]
+    env.reset(seed=3)
+    assert env.revisits().tolist() == [0, 0] and env.visits.sum() == 2  # a new episode starts afresh

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from llm4marl.distill import schedules
-from llm4marl.distill.actors import MapInput, ViewInput, build_actor, observe
+from llm4marl.distill.actors import REVISITS, MapInput, RevisitsInput, ViewInput, build_actor, observe
 from llm4marl.distill.config import TrainConfig
 from llm4marl.distill.evaluate import evaluate_run
 from llm4marl.distill.networks import CELL
@@ -87,8 +87,21 @@ def test_map_input_marks_the_agent_its_facing_and_what_it_sees_now():
     assert view.shape == (2, ViewInput(env).dim)
 
 
+def test_the_revisits_input_is_the_gru_input_plus_the_capped_count():
+    env = make("RedBlueDoors-6x6")
+    obs, _ = env.reset(seed=1)
+    for _ in range(6):  # agent 0 turns on the spot: back at its start facing after 4 turns
+        obs, *_ = env.step({"agent_0": 0, "agent_1": 2})
+    inp, view = RevisitsInput(env), ViewInput(env)
+    x = observe(inp, [env], [obs], [None])
+    assert x.shape == (2, view.dim + REVISITS) and inp.dim == view.dim + REVISITS
+    assert np.array_equal(x[:, :view.dim], observe(view, [env], [obs], [None]))
+    counts = np.minimum(env.revisits(), REVISITS - 1)
+    assert counts[0] == 1 and np.array_equal(x[:, view.dim:].argmax(1), counts) and np.all(x[:, view.dim:].sum(1) == 1)
+
+
 def test_every_actor_trains_evaluates_and_resumes_exactly(tmp_path: Path):
-    for actor in ("view", "gru", "map"):
+    for actor in ("view", "gru", "gru-visits", "map"):
         kw = {**TINY, "teacher": "oracle", "actor": actor, "distill_epochs": 2, "anneal_steps": 1000}
         full = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-full", total_steps=3 * 64, **kw))
         train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-cut", total_steps=2 * 64, **kw))
@@ -154,9 +167,10 @@ def test_bad_student_settings(tmp_path: Path):
 def test_build_actor_shapes():
     env = make("LockedHallway-2Rooms")
     env.reset(seed=0)
-    for kind in ("view", "gru", "map"):
+    for kind in ("view", "gru", "gru-visits", "map"):
         inp, net = build_actor(kind, env, 32)
-        out = net.step(torch.zeros(5, inp.dim), net.initial(5))[0] if kind == "gru" else net(torch.zeros(5, inp.dim))
+        recurrent = kind.startswith("gru")
+        out = net.step(torch.zeros(5, inp.dim), net.initial(5))[0] if recurrent else net(torch.zeros(5, inp.dim))
         assert out.shape == (5, 7)
 
 

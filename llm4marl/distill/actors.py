@@ -5,6 +5,10 @@
 - ``gru`` (rMAPPO's): the same input, an MLP base, then a GRU whose hidden state carries what the
   agent saw and did earlier in the episode (zeroed at each episode's start); trained on chunks of
   consecutive steps replayed from the hidden state stored at each chunk's start.
+- ``gru-visits``: ``gru``'s input plus how often the agent has stood on its cell facing its way
+  earlier in the episode (0, 1, 2, 3 or more, one-hot; the env's ``revisits``). A greedy recurrent
+  policy can fall into a cycle (turning on the spot, or round a few cells) until the episode times
+  out; the count changes every lap, so the same place and view stop looking the same.
 - ``map``: the agent's own remembered map in world coordinates -- what
   :class:`~llm4marl.envs.memory.AgentMemory` holds, the map c(s) is rendered from and the skills plan
   over -- as one-hot cell channels, plus a channel each for where the agent is, where it faces, the
@@ -30,7 +34,7 @@ from llm4marl.envs.adapter import GridParallelEnv
 from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
 
-ACTORS = ("view", "gru", "map")
+ACTORS = ("view", "gru", "gru-visits", "map")
 _EYE4 = np.eye(4, dtype=np.float32)
 
 
@@ -86,6 +90,25 @@ class ViewInput:
 class RecurrentViewInput(ViewInput):
     def network(self, hidden: int) -> nn.Module:
         return GRUActor(self.dim, hidden)
+
+
+#: Earlier visits of the agent's (cell, facing) this episode as a one-hot: 0, 1, 2, 3 or more.
+REVISITS = 4
+
+
+class RevisitsInput(RecurrentViewInput):
+    """The ``gru`` input plus the agent's earlier visits of where it stands now, facing the way it faces."""
+
+    def __init__(self, env: GridParallelEnv) -> None:
+        super().__init__(env)
+        self.dim += REVISITS
+
+    def raw(self, env: GridParallelEnv, obs: dict, tracker: SituationTracker | None) -> tuple[np.ndarray, ...]:
+        return (*_views(env, obs), np.minimum(env.revisits(), REVISITS - 1))
+
+    def encode(self, raws: list[tuple[np.ndarray, ...]]) -> np.ndarray:
+        revisits = np.concatenate([r[2] for r in raws])
+        return np.concatenate([super().encode(raws), np.eye(REVISITS, dtype=np.float32)[revisits]], axis=1)
 
 
 #: Map channels after the cell one-hot: the agent itself, in view now, another agent now, its facing (4).
@@ -248,6 +271,8 @@ def actor_input(kind: str, env: GridParallelEnv) -> ActorInput:
         return ViewInput(env)
     if kind == "gru":
         return RecurrentViewInput(env)
+    if kind == "gru-visits":
+        return RevisitsInput(env)
     if kind == "map":
         return MapInput(env)
     raise UserError(f"unknown --actor {kind!r}; choose {', '.join(ACTORS)}.")

@@ -44,7 +44,8 @@ class TrainConfig:
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
     hidden: int = 128                 # [S] (MAPPO: 64)
-    actor: str = "gru"                # gru (local view, MLP, GRU) | view (MLP alone) | map (remembered map, CNN) [S]
+    actor: str = "gru"                # gru (local view, MLP, GRU) | gru-visits (+ earlier visits of here) | view
+    #                                   (MLP alone) | map (remembered map, CNN) [S]
     chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
     distill_epochs: int = 10          # extra actor-only passes over the batch's labelled steps, loss lambda*KL [S]
     distill_minibatches: int = 4      # minibatches of each of those passes [O]

@@ -9,6 +9,9 @@ Replaces multigrid's own ``multigrid.pettingzoo`` wrapper, which breaks under gy
   holds (type, colour, state) per cell and the agent sits at (view // 2, view - 1) facing up;
 - ``state()`` is the global state for a centralised critic (see :meth:`GridParallelEnv.state`);
 - infos carry ``{"success": bool}`` per agent;
+- ``visits`` counts, per agent, the steps of this episode it has stood on each cell facing each way
+  (what an agent can keep by itself: where it is, by adding up its own moves), and
+  :meth:`GridParallelEnv.revisits` reads it for the cell and facing each agent is at now;
 - an episode ends from the terminations / truncations the world reports, never from its agent list,
   and a step may omit finished agents (the world still gets an action for each: ``done``, a no-op).
 """
@@ -48,6 +51,7 @@ class GridParallelEnv(ParallelEnv):
         self.state_space = spaces.Box(0, 255, (self.state_size,), dtype=np.uint8)
         self._first_seed = seed
         self._noop_actions = dict.fromkeys(range(world.num_agents), NOOP)
+        self.visits = np.zeros((world.num_agents, world.width, world.height, 4), np.int32)
 
     # -- spaces ----------------------------------------------------------------------------------
     @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo asks
@@ -74,6 +78,8 @@ class GridParallelEnv(ParallelEnv):
             seed, self._first_seed = self._first_seed, None
         obs, _ = self.world.reset(seed=seed)
         self.agents = self.possible_agents[:]
+        self.visits[:] = 0
+        self._count_visits()
         return self._observations(obs, self.agents), {a: {"success": False} for a in self.agents}
 
     def step(self, actions: dict[str, int]):  # type: ignore[override]
@@ -81,6 +87,7 @@ class GridParallelEnv(ParallelEnv):
         for name, action in actions.items():
             world_actions[self.agent_index[name]] = int(action)
         obs, rew, term, trunc, _ = self.world.step(world_actions)
+        self._count_visits()
         live = self.agents
         index = self.agent_index
         success = bool(self.world.success)
@@ -91,6 +98,20 @@ class GridParallelEnv(ParallelEnv):
         observations = self._observations(obs, live)
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
+
+    def _count_visits(self) -> None:
+        pos, facing = self._here()
+        np.add.at(self.visits, (np.arange(len(pos)), pos[:, 0], pos[:, 1], facing), 1)
+
+    def _here(self) -> tuple[np.ndarray, np.ndarray]:
+        states = self.world.agent_states
+        return np.asarray(states.pos), np.asarray(states.dir) % 4
+
+    def revisits(self) -> np.ndarray:
+        """[agents] int: how many earlier steps of this episode each agent stood where it stands now,
+        facing the way it faces now (0 the first time)."""
+        pos, facing = self._here()
+        return self.visits[np.arange(len(pos)), pos[:, 0], pos[:, 1], facing] - 1
 
     def _observations(self, obs: dict[int, dict], names: list[str]) -> dict[str, dict]:
         index = self.agent_index
