@@ -6,7 +6,7 @@ Collects fresh exploratory datasets (skills policy, seeds the prompts have never
 template's worked examples, labels them with every style, and reports top-1 agreement with the
 chooser's most frequent option and the mean probability given to it (see llm4marl.pipeline.quality).
 
-    python benchmarks/teacher_quality.py [--contexts 12] [--model PATH] [--out results.json]
+    python benchmarks/teacher_quality.py [--contexts 12] [--model PATH] [--text 2] [--out results.json]
 """
 
 from __future__ import annotations
@@ -43,6 +43,11 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("4-shot + debate examples (plans), length-normalised, debate as plans", str(PROMPTS / "kshot-debate-plans.txt"),
      True, 1, {"debate": "plans"}),
     ("4-shot + debate examples (performs), length-normalised", str(PROMPTS / "kshot-debate-performs.txt"), True, 1, {}),
+    ("4-shot text-v2 examples, length-normalised", str(PROMPTS / "kshot-v2.txt"), True, 1, {}),
+    ("4-shot + a wait example (text-v2 examples without nearest facts), length-normalised",
+     str(PROMPTS / "kshot-wait.txt"), True, 1, {}),
+    ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
+     {}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )
@@ -65,6 +70,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=1000, help="collect seed (another seed: fresh situations)")
     parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--text", type=int, default=1, help="text version of the collected situations (1 or 2)")
     parser.add_argument("--envs", nargs="*", default=list(ENVS), help="envs to measure on (default: all five)")
     parser.add_argument("--styles", nargs="*", default=None, help="labels of STYLES to run (default: all)")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
@@ -77,7 +83,8 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     for env in args.envs:
         out = tmp / env
-        collect(CollectConfig(env=env, out=out, episodes=args.episodes, policy="skills", seed=args.seed))
+        collect(CollectConfig(env=env, out=out, episodes=args.episodes, policy="skills", seed=args.seed,
+                              text=args.text))
         dataset = Dataset.open(out)
         contexts = distinct_contexts(dataset)
         ids = sorted(cid for cid, (texts, _) in contexts.items() if not set(texts) & examples)
@@ -96,7 +103,7 @@ def main() -> None:
           f"{len(args.envs)} envs; model {backend.name}")
 
     results: dict[str, dict] = {"baselines": {k: vars(v) for k, v in baselines(options, targets, keys).items()},
-                                "styles": {}, "pairs": len(keys), "model": backend.name}
+                                "styles": {}, "pairs": len(keys), "model": backend.name, "text": args.text}
     for name, v in results["baselines"].items():
         print(f"{name:<44} top-1 {v['top1']:.3f}   mean P(oracle) {v['mean_p']:.3f}")
     for label, template_name, length_norm, order_average, other in run:

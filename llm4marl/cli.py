@@ -128,6 +128,8 @@ def collect(
     env_arg: EnvArgsOpt = None,
     option_steps: Annotated[int, typer.Option(help="skills/mixed: max steps per option.")] = 20,
     primitive_prob: Annotated[float, typer.Option(help="mixed: chance of a random primitive action per step.")] = 0.3,
+    text: Annotated[int, typer.Option(help="Text version of c(s): 1 (the paper's form) or 2 (adds which agent "
+                                           "is nearest to each door and key; multi-agent envs).")] = 1,
 ) -> None:
     """Roll out exploratory policies and store every agent-step as Parquet (stage one).
 
@@ -139,7 +141,7 @@ def collect(
 
     config = CollectConfig(env=env, out=out, episodes=episodes, policy=policy, seed=seed,
                            env_kwargs=_parse_env_args(env_arg or []), option_steps=option_steps,
-                           primitive_prob=primitive_prob)
+                           primitive_prob=primitive_prob, text=text)
     progress = _Progress(
         TextColumn("[bold]collect[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
         TextColumn("episodes"), TextColumn("{task.fields[rate]}"), TimeElapsedColumn(),

@@ -114,6 +114,25 @@ def test_append_other_env_is_a_clear_error(tmp_path: Path):
         collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=1, env_kwargs={"agents": 3}))
 
 
+def test_text_version_is_the_datasets_and_another_is_a_clear_error(tmp_path: Path):
+    out = tmp_path / "d"
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=1, policy="skills", text=2))
+    dataset = Dataset.open(out)
+    assert dataset.manifest["text_version"] == dataset.text_version == 2
+    texts = [t for (t,) in _sql(f"select distinct text from '{out}/observations/*.parquet'")]
+    assert any(" is nearest to the " in t for t in texts)
+    with pytest.raises(UserError, match=r"holds text version 2 situations; this run writes version 1\. Use --text 2"):
+        collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=1, policy="skills", seed=1))
+    with pytest.raises(UserError, match="--text must be one of 1, 2, got 3"):
+        collect(CollectConfig(env="RedBlueDoors-6x6", out=tmp_path / "e", episodes=1, text=3))
+    old = tmp_path / "old"  # a dataset made before the field: version 1
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=old, episodes=1))
+    manifest = json.loads((old / MANIFEST).read_text())
+    del manifest["text_version"]
+    (old / MANIFEST).write_text(json.dumps(manifest))
+    assert Dataset.open(old).text_version == 1
+
+
 def test_same_run_with_other_settings_is_a_clear_error(tmp_path: Path):
     out = tmp_path / "d"
     collect(CollectConfig(env="RedBlueDoors-6x6", out=out, episodes=1, policy="mixed"))

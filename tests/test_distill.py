@@ -131,6 +131,25 @@ def store(labelled: Path, tmp_path: Path) -> Path:
     return copy
 
 
+def test_training_on_text_v2_labels_looks_them_up_in_text_v2(llm, tmp_path: Path):
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.distill.train import Trainer
+    from llm4marl.pipeline.collect import CollectConfig, collect
+    from llm4marl.pipeline.label import LabelConfig, label
+
+    data = tmp_path / "v2"
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=data, episodes=2, policy="oracle", seed=3, text=2))
+    label(LabelConfig(data=data, rounds=1, limit=6), backend=llm)  # the most visited situations
+    config = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", labels=data, total_steps=2 * 32,
+                         anneal_steps=1000, refresh=False, **TINY)
+    trainer = Trainer(config)
+    assert trainer.teacher.text_version == 2 and all(t.text_version == 2 for t in trainer.trackers)
+    stored = {cid for cid, _ in trainer.teacher.table}
+    assert Dataset.open(data).text_version == 2 and stored
+    metrics = train(config).metrics
+    assert metrics[0]["label_hit_rate"] > 0  # a v1 tracker would find none of these ids
+
+
 def test_tiny_training_run_from_real_labels(store, tmp_path: Path):
     result = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", labels=store,
                                total_steps=2 * 32 * 3, anneal_steps=1000, **TINY))

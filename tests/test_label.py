@@ -180,9 +180,17 @@ def test_sample_mode_is_seeded(tiny, tmp_path, llm):
         result = label(LabelConfig(data=data, mode="sample", samples=3, rounds=1, seed=seed, limit=2), backend=llm)
         assert result.contexts_labelled == 2
         runs.append(_labels(data))
-        for *_, options, probs, _choice in runs[-1]:
-            assert abs(sum(probs) - 1) < 1e-6
-            assert all(abs(p * 3 - round(p * 3)) < 1e-9 for p in probs) or probs == [1 / len(options)] * len(options)
+        # the probabilities are the frequencies of the valid replies (at most 3: invalid ones are retried,
+        # a few times), uniform where none was valid
+        votes: dict[tuple, list[str]] = {}
+        for cid, agent, round_, parsed in duckdb.sql(f"""select context_id, agent, round, parsed
+                from '{data}/transcripts/*.parquet' where parsed is not null""").fetchall():
+            votes.setdefault((cid, agent, round_), []).append(parsed)
+        for cid, agent, round_, options, probs, _choice in runs[-1]:
+            got = votes.get((cid, agent, round_), [])
+            assert len(got) <= 3
+            expected = [got.count(o) / len(got) for o in options] if got else [1 / len(options)] * len(options)
+            assert probs == pytest.approx(expected, abs=1e-9)
     assert runs[0] == runs[1]
     replies = duckdb.sql(f"select count(*), count(parsed) from '{tmp_path}/a/transcripts/*.parquet'").fetchall()[0]
     assert replies[0] >= 2 * 2 * 3  # at least samples x agents x contexts calls, more with retries

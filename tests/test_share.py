@@ -471,6 +471,18 @@ def test_merge_refuses_datasets_of_other_envs(tiny: Path, tmp_path: Path):
     assert tree(tmp_path / "box") == before
 
 
+def test_merge_refuses_datasets_of_other_text_versions(tiny: Path, tmp_path: Path):
+    other = tmp_path / "box" / "v2"
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=other, episodes=1, policy="skills", seed=5, text=2))
+    a = copy(tiny, tmp_path / "box" / "a")
+    before = tree(tmp_path / "box")
+    result = cli("datasets", "merge", a, other, "--out", tmp_path / "box" / "m")
+    out = lines(result.output)
+    assert result.exit_code == 2 and len(out) == 1, result.output
+    assert "merge only datasets of one text version" in out[0]
+    assert tree(tmp_path / "box") == before
+
+
 def test_merge_refuses_a_non_empty_out(tiny: Path, tmp_path: Path):
     (tmp_path / "full").mkdir()
     (tmp_path / "full" / "x").write_text("x")

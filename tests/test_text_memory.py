@@ -10,7 +10,7 @@ from multigrid.core.constants import Color, State
 from llm4marl.envs import make
 from llm4marl.envs.memory import AGENT, BALL, DOOR, KEY, LAVA, UNSEEN
 from llm4marl.pipeline.situation import SituationTracker
-from llm4marl.pipeline.text import context_id, describe
+from llm4marl.pipeline.text import context_id, describe, nearest_sentences
 
 RED, BLUE, GREY, YELLOW = (Color.red.to_index(), Color.blue.to_index(), Color.grey.to_index(),
                            Color.yellow.to_index())
@@ -55,6 +55,65 @@ def test_golden_text_of_a_real_env():
 def test_context_id_is_sha256_of_the_joint_text():
     assert context_id(["a", "b"]) == hashlib.sha256(b"a\nb").hexdigest()[:16] == "7e18f737311b2dc3"
     assert context_id(["a", "b"]) != context_id(["b", "a"])
+
+
+def test_golden_text_v2_says_who_is_nearest():
+    text = describe(0, [(DOOR, BLUE, CLOSED), (DOOR, RED, CLOSED), (KEY, RED, 0)], None, [(1, None)],
+                    nearest=[(DOOR, BLUE, 1), (DOOR, RED, 0), (KEY, RED, 0)])
+    assert text == ("You are agent 1. Agent 1 sees a red key, a closed red door, a closed blue door and agent 2, "
+                    "and holds nothing. Agent 1 is nearest to the red key and the red door. "
+                    "Agent 2 is nearest to the blue door.")
+    assert nearest_sentences([]) == ""
+
+
+def test_context_id_names_the_text_version():
+    assert context_id(["a", "b"], 1) == context_id(["a", "b"])  # v1 ids are unchanged
+    assert context_id(["a", "b"], 2) == hashlib.sha256(b"text v2\na\nb").hexdigest()[:16] != context_id(["a", "b"])
+
+
+def _walk(env_id: str, seed: int, version: int, steps: int = 120):
+    """(texts, context id, chooser's options, positions) at every step of one seeded random walk."""
+    env = make(env_id)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    tracker = SituationTracker(env, text_version=version)
+    tracker.reset(obs)
+    out = []
+    for _ in range(steps):
+        if not env.agents:
+            break
+        out.append((list(tracker.texts), tracker.context_id, list(tracker.oracle), tracker.positions.copy(),
+                    [dict((o[:2], o) for o in objs) for objs in tracker.objects], tracker.memory.maps.copy()))
+        obs, *_ = env.step({a: int(rng.integers(0, 7)) for a in env.agents})
+        tracker.update(obs)
+    return out
+
+
+def test_text_v2_is_v1_plus_who_is_nearest_to_each_remembered_door_and_key():
+    for env_id, seed in (("RedBlueDoors-6x6", 1), ("LockedHallway-2Rooms", 3)):
+        v1, v2 = _walk(env_id, seed, 1), _walk(env_id, seed, 2)
+        facts_seen = set()
+        for (t1, cid1, oracle1, pos, objects, maps), (t2, cid2, oracle2, *_) in zip(v1, v2, strict=True):
+            assert oracle1 == oracle2  # the chooser does not depend on the text
+            assert cid1 != cid2
+            for a, (one, two) in enumerate(zip(t1, t2, strict=True)):
+                assert two.startswith(one)
+                for t, c in objects[a]:
+                    if t not in (DOOR, KEY):
+                        continue
+                    xs, ys = np.nonzero((maps[a][..., 0] == t) & (maps[a][..., 1] == c))
+                    dist = [min(abs(p[0] - x) + abs(p[1] - y) for x, y in zip(xs, ys, strict=True)) for p in pos]
+                    nearest = int(np.argmin(dist))
+                    name = f"{Color.from_index(c).value} {'door' if t == DOOR else 'key'}"
+                    sentence = next(s for s in two[len(one):].split(".") if f"the {name}" in s)
+                    assert sentence.strip().startswith(f"Agent {nearest + 1} is nearest to"), (two, dist)
+                    facts_seen.add((env_id, nearest != a))
+        assert {(env_id, True), (env_id, False)} <= facts_seen  # both "I am nearest" and "another is"
+
+
+def test_text_v2_of_a_single_agent_env_reads_as_v1():
+    (t1, cid1, *_), (t2, cid2, *_) = _walk("SimpleDoorKey", 0, 1, 1)[0], _walk("SimpleDoorKey", 0, 2, 1)[0]
+    assert t1 == t2 and cid1 != cid2
 
 
 def test_memory_agrees_with_the_world_where_it_looks():

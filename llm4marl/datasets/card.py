@@ -242,6 +242,7 @@ def render_card(manifest: dict[str, Any]) -> str:
         f"- env id: `{env_id}`",
         f"- env kwargs: `{json.dumps(env.get('kwargs') or {}, sort_keys=True)}`",
         f"- option vocabulary: {len(manifest.get('option_vocabulary') or [])} options (listed in `manifest.json`)",
+        f"- text version: {manifest.get('text_version', 1)} (`llm4marl collect --text`)",
         f"- schema version: {manifest.get('schema_version', SCHEMA_VERSION)} (the llm4marl dataset format)",
         f"- license: {manifest.get('license', DEFAULT_LICENSE)}",
         f"- created by {manifest.get('created_by', '?')} at {manifest.get('created_at', '?')}", "",

@@ -154,6 +154,10 @@ def check_compatible(sources: list[Source]) -> None:
             raise UserError(f"{first.root} and {other.root} have other option vocabularies (made by "
                             f"{first.manifest.get('created_by')} and {other.manifest.get('created_by')}): "
                             "merge only datasets of one vocabulary.")
+        if first.manifest.get("text_version", 1) != other.manifest.get("text_version", 1):
+            raise UserError(f"{first.root} holds text version {first.manifest.get('text_version', 1)} situations, "
+                            f"{other.root} version {other.manifest.get('text_version', 1)}: their context ids "
+                            "name different texts; merge only datasets of one text version.")
 
 
 def merge_runs(sources: list[Source]) -> dict[str, Any]:
@@ -393,7 +397,7 @@ def merge(sources: list[str | Path], out: str | Path, license: str | None = None
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.merge-{os.getpid()}-{secrets.token_hex(4)}{TMP_SUFFIX}"
     try:
-        dataset = Dataset.create(tmp, first["env"], first["option_vocabulary"])
+        dataset = Dataset.create(tmp, first["env"], first["option_vocabulary"], first.get("text_version", 1))
         dataset.manifest.update(runs=runs, teachers=teachers, license=chosen,
                                 created_at=min(s.manifest.get("created_at", "") for s in opened) or
                                 dataset.manifest["created_at"])

@@ -127,9 +127,10 @@ class Dataset:
         return dataset
 
     @classmethod
-    def create(cls, root: str | Path, env: dict[str, Any], option_vocabulary: list[str]) -> Dataset:
+    def create(cls, root: str | Path, env: dict[str, Any], option_vocabulary: list[str],
+               text_version: int = 1) -> Dataset:
         """Open the dataset at ``root`` for appending, or create it. ``env`` is ``{"id", "kwargs"}``;
-        an existing dataset must hold the same env, kwargs and option vocabulary."""
+        an existing dataset must hold the same env, kwargs, option vocabulary and text version."""
         root = Path(root)
         _ensure_directory(root)
         if (root / MANIFEST).exists():
@@ -142,6 +143,9 @@ class Dataset:
                 )
             if dataset.manifest["option_vocabulary"] != list(option_vocabulary):
                 raise UserError(f"{root} was made with another option vocabulary; use another --out.")
+            if dataset.text_version != text_version:
+                raise UserError(f"{root} holds text version {dataset.text_version} situations; this run writes "
+                                f"version {text_version}. Use --text {dataset.text_version} or another --out.")
             return dataset
         leftovers = [p for t in TABLES for p in (root / t).glob(PART_GLOB)]
         if leftovers:
@@ -154,6 +158,7 @@ class Dataset:
             "env": env,
             "license": DEFAULT_LICENSE,
             "option_vocabulary": list(option_vocabulary),
+            "text_version": text_version,
             "runs": {},
             "parts": {t: {} for t in TABLES},
             "counts": {},
@@ -162,6 +167,12 @@ class Dataset:
         dataset._recount()
         dataset.save()
         return dataset
+
+    @property
+    def text_version(self) -> int:
+        """Which text c(s) its rows hold (:mod:`llm4marl.pipeline.text`); datasets older than the
+        field hold version 1."""
+        return int(self.manifest.get("text_version", 1))
 
     # -- parts ------------------------------------------------------------------------------------
     def part_paths(self, table: str) -> list[Path]:

@@ -102,19 +102,20 @@ def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels"
     _check(episodes)
     source, _ = parse_teacher(kind)
     env_id = resolve(env_id).id
-    table = None
+    table, text_version = None, 1
     if source == "labels":
         if data is None:
             raise UserError("--teacher labels needs the labelled dataset: --teacher DATA.")
-        env_kwargs = env_of_dataset(Dataset.open(data), env_id, env_kwargs)
-        table = load_labels(data, env_id, env_kwargs, teacher_id)
-    teacher = TeacherPolicy(kind, table)
+        dataset = Dataset.open(data)
+        env_kwargs = env_of_dataset(dataset, env_id, env_kwargs)
+        table, text_version = load_labels(data, env_id, env_kwargs, teacher_id), dataset.text_version
+    teacher = TeacherPolicy(kind, table, text_version)
     label = "teacher alone" if source == "labels" else f"teacher alone ({kind})"
     results = []
     for mode in modes:
         counts = [0, 0]
         played = play(env_id, teacher_policy(teacher, mode == "greedy", seed, counts), episodes, seed, tracker=True,
-                      oracle=source == "oracle", **env_kwargs)
+                      oracle=source == "oracle", text_version=text_version, **env_kwargs)
         extra = {"unlabelled_steps": counts[0] / counts[1] if counts[1] else math.nan}
         results.append(_result(label, env_id, mode, episodes, seed, played, extra))
     return results

@@ -25,7 +25,7 @@ Policy = Callable[[GridParallelEnv, SituationTracker | None, dict], dict[str, in
 
 
 def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = False, oracle: bool = False,
-         **env_kwargs: Any) -> tuple[int, float, float]:
+         text_version: int = 1, **env_kwargs: Any) -> tuple[int, float, float]:
     """Run ``episodes`` episodes on seeds ``seed + i``: (successes, mean return, mean length)."""
     env = make(env_id, **env_kwargs)
     successes, returns, lengths = 0, [], []
@@ -33,7 +33,7 @@ def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = 
         obs, _ = env.reset(seed=seed + i)
         if hasattr(policy, "reset"):
             policy.reset(env)
-        follow = SituationTracker(env, oracle=oracle) if tracker else None
+        follow = SituationTracker(env, oracle=oracle, text_version=text_version) if tracker else None
         if follow is not None:
             follow.reset(obs)
         total, steps = 0.0, 0

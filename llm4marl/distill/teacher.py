@@ -49,9 +49,12 @@ def parse_teacher(kind: str) -> tuple[str, float]:
 
 class TeacherPolicy:
     def __init__(self, kind: str,
-                 table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None) -> None:
+                 table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None,
+                 text_version: int = 1) -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
+        #: the text version of the labels' context ids: trackers that look labels up must use it
+        self.text_version = text_version
         if self.source == "labels" and table is None:
             raise UserError("--teacher labels needs --labels DATA (a labelled dataset).")
         self.table = table or {}

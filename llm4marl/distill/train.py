@@ -84,9 +84,12 @@ class Trainer:
         spec = resolve(config.env)
         self.env_id = spec.id
         kind = config.teacher_kind
-        table = (load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
-                 if kind == "labels" and config.labels is not None else None)
-        self.teacher = TeacherPolicy(kind, table) if kind is not None and config.teacher_coef > 0 else None
+        table, text_version = None, 1
+        if kind == "labels" and config.labels is not None:
+            table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
+            text_version = Dataset.open(config.labels).text_version
+        self.teacher = (TeacherPolicy(kind, table, text_version) if kind is not None and config.teacher_coef > 0
+                        else None)
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
             self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts,
@@ -111,7 +114,7 @@ class Trainer:
         self.plateau = schedules.Plateau(config.teacher_coef)
         self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
         oracle = self.teacher is not None and self.teacher.source == "oracle"
-        self.trackers = [SituationTracker(env, oracle=oracle) for env in self.envs]
+        self.trackers = [SituationTracker(env, oracle=oracle, text_version=text_version) for env in self.envs]
         self.episodes_started = 0
         self.env_steps = 0
         self.iteration_done = 0
@@ -194,7 +197,8 @@ class Trainer:
         counts = [0, 0]
         _, ret, _ = play(self.env_id, teacher_policy(self.teacher, False, TRAIN_EVAL_SEED, counts),
                          self.config.eval_episodes, TRAIN_EVAL_SEED, tracker=True,
-                         oracle=self.teacher.source == "oracle", **self.config.env_kwargs)
+                         oracle=self.teacher.source == "oracle", text_version=self.teacher.text_version,
+                         **self.config.env_kwargs)
         return ret
 
     # -- one iteration ------------------------------------------------------------------------------

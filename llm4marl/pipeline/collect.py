@@ -25,7 +25,7 @@ from llm4marl.errors import UserError
 from llm4marl.pipeline.options import VOCABULARY, VOCABULARY_VERSION
 from llm4marl.pipeline.policies import POLICIES, make_behaviour
 from llm4marl.pipeline.situation import SituationTracker
-from llm4marl.pipeline.text import object_name
+from llm4marl.pipeline.text import TEXT_VERSIONS, object_name
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,7 @@ class CollectConfig:
     option_steps: int = 20        # skills/mixed: steps an option may run before another is drawn
     primitive_prob: float = 0.3   # mixed: chance per step of a random primitive action
     part_rows: int = 50_000       # agent-steps buffered before a part is written
+    text: int = 1                 # text version of c(s) (pipeline.text): 2 adds who is nearest to what
 
     @property
     def run(self) -> str:
@@ -101,6 +102,8 @@ def _check(config: CollectConfig) -> None:
         raise UserError(f"--episodes must be at least 1, got {config.episodes}.")
     if not 0.0 <= config.primitive_prob <= 1.0:
         raise UserError(f"primitive_prob must lie in [0, 1], got {config.primitive_prob}.")
+    if config.text not in TEXT_VERSIONS:
+        raise UserError(f"--text must be one of {', '.join(map(str, TEXT_VERSIONS))}, got {config.text}.")
     if config.option_steps < 1:
         raise UserError(f"option_steps must be at least 1, got {config.option_steps}.")
     if not RUN_NAME_RE.match(config.run):
@@ -115,10 +118,11 @@ def collect(
     _check(config)
     spec = resolve(config.env)
     env_kwargs = spec.kwargs(**config.env_kwargs)
-    dataset = Dataset.create(config.out, {"id": spec.id, "kwargs": env_kwargs}, list(VOCABULARY))
+    dataset = Dataset.create(config.out, {"id": spec.id, "kwargs": env_kwargs}, list(VOCABULARY), config.text)
     run = config.run
     run_config = {k: v for k, v in asdict(config).items() if k not in ("out", "env", "env_kwargs", "episodes")}
     run_config.pop("part_rows")
+    run_config.pop("text")  # a dataset-wide setting, in the manifest
     previous = dataset.manifest["runs"].get(run)
     if previous is not None and previous["config"] != run_config:
         raise UserError(
@@ -136,7 +140,7 @@ def collect(
     todo = [e for e in range(config.episodes) if e not in done]
 
     env = make(spec.id, **config.env_kwargs)
-    tracker = SituationTracker(env)
+    tracker = SituationTracker(env, text_version=config.text)
     behaviour = make_behaviour(config.policy, config.option_steps, config.primitive_prob)
     names = env.possible_agents
     held_names: dict[Any, str | None] = {None: None}

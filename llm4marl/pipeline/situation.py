@@ -12,7 +12,7 @@ import numpy as np
 from multigrid.core.agent import AgentState
 
 from llm4marl.envs.adapter import GridParallelEnv
-from llm4marl.envs.memory import EMPTY, UNSEEN, AgentMemory, seen_objects
+from llm4marl.envs.memory import DOOR, EMPTY, KEY, UNSEEN, AgentMemory, seen_objects
 from llm4marl.envs.registry import resolve
 from llm4marl.pipeline import text as textmod
 from llm4marl.pipeline.options import admissible, parse
@@ -32,10 +32,14 @@ class SituationTracker:
     None) for every agent index ``a``.
     """
 
-    def __init__(self, env: GridParallelEnv, oracle: bool = True) -> None:
+    def __init__(self, env: GridParallelEnv, oracle: bool = True, text_version: int = 1) -> None:
+        if text_version not in textmod.TEXT_VERSIONS:
+            raise ValueError(f"text version {text_version} is not one of {textmod.TEXT_VERSIONS}")
         self.env = env
         world = env.world
         self.n = world.num_agents
+        self.text_version = text_version
+        self._says_nearest = text_version >= 2 and self.n > 1
         self.memory = AgentMemory(self.n, world.width, world.height)
         self._chooser = chooser_for(resolve(env.env_id).family) if oracle else None
         self._images = np.zeros((self.n, env.view_size, env.view_size, 3), dtype=np.uint8)
@@ -45,6 +49,8 @@ class SituationTracker:
         self._oracle_key: tuple | None = None
         self.objects: list[tuple] = [()] * self.n
         self.seen: list[frozenset] = [frozenset()] * self.n
+        #: text v2: per agent, (type, colour, cells [m, 2]) of each door and key kind it remembers
+        self._cells: list[tuple[tuple[int, int, np.ndarray], ...]] = [()] * self.n
         self.texts: list[str] = [""] * self.n
         self.options: list[tuple[str, ...]] = [()] * self.n
         self.oracle: list[str] = [""] * self.n
@@ -81,25 +87,29 @@ class SituationTracker:
     def _derive(self) -> None:
         carry = self._carry
         changed = self.memory.objects_changed
-        # Texts, options and choices depend only on remembered objects, what agents hold and who
-        # sees whom: most steps change none of them.
-        signature = (carry.tobytes(), self.memory.visible.tobytes())
+        for a in np.flatnonzero(changed):
+            self.objects[a] = seen_objects(self.memory.maps[a])
+            self.seen[a] = frozenset((o[0], o[1]) for o in self.objects[a])
+            if self._says_nearest:
+                self._cells[a] = self._errand_cells(a)
+        nearest = tuple(self._nearest(a) for a in range(self.n)) if self._says_nearest else ()
+        # Texts, options and choices depend only on remembered objects, what agents hold, who
+        # sees whom (and in text v2 who is nearest to what): most steps change none of them.
+        signature = (carry.tobytes(), self.memory.visible.tobytes(), nearest)
         if signature == self._signature and not changed.any():
             return
         self._signature = signature
         for a in range(self.n):
             t, c = int(carry[a, 0]), int(carry[a, 1])
             self.carrying[a] = None if t in (EMPTY, UNSEEN) else (t, c)
-            if changed[a]:
-                self.objects[a] = seen_objects(self.memory.maps[a])
-                self.seen[a] = frozenset((o[0], o[1]) for o in self.objects[a])
         visible = self.memory.visible
         for a in range(self.n):
             others = tuple((b, self.carrying[b]) for b in range(self.n) if visible[a, b] and b != a)
-            key = (a, self.objects[a], self.carrying[a], others)
+            facts = nearest[a] if nearest else ()
+            key = (a, self.objects[a], self.carrying[a], others, facts)
             text = self._text_cache.get(key)
             if text is None:
-                text = self._text_cache[key] = textmod.describe(a, self.objects[a], self.carrying[a], others)
+                text = self._text_cache[key] = textmod.describe(a, self.objects[a], self.carrying[a], others, facts)
             self.texts[a] = text
             okey = (self.objects[a], self.carrying[a])
             opts = self._options_cache.get(okey)
@@ -109,10 +119,26 @@ class SituationTracker:
         joint = tuple(self.texts)
         cid = self._id_cache.get(joint)
         if cid is None:
-            cid = self._id_cache[joint] = textmod.context_id(joint)
+            cid = self._id_cache[joint] = textmod.context_id(joint, self.text_version)
         self.context_id = cid
         if self._chooser is not None:
             self._choose()
+
+    def _errand_cells(self, a: int) -> tuple[tuple[int, int, np.ndarray], ...]:
+        types = self.memory.maps[a][..., 0]
+        out = []
+        for t, c in sorted({(o[0], o[1]) for o in self.objects[a] if o[0] in (DOOR, KEY)}):
+            xs, ys = np.nonzero((types == t) & (self.memory.maps[a][..., 1] == c))
+            out.append((t, c, np.stack([xs, ys], axis=1)))
+        return tuple(out)
+
+    def _nearest(self, a: int) -> tuple[tuple[int, int, int], ...]:
+        """(type, colour, nearest agent) for each door and key kind agent ``a`` remembers: the agent
+        (any, seen or not) with the least Manhattan distance to its nearest remembered cell, ties to
+        the lower index -- the chooser's rule."""
+        pos = self.positions
+        return tuple((t, c, int(np.abs(pos[:, None, :] - cells[None]).sum(-1).min(1).argmin()))
+                     for t, c, cells in self._cells[a])
 
     def _choose(self) -> None:
         world = self.env.world
