@@ -399,6 +399,9 @@ def train(
         help="PPO minibatches per epoch (default 1; 4 learns the multi-agent envs in fewer env steps).")] = None,
     entropy_coef: Annotated[float | None, typer.Option(help="Entropy bonus (default 0; MAPPO's is 0.01).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam step size (default 5e-4).")] = None,
+    target_kl: Annotated[float | None, typer.Option(
+        help="Stop a batch's PPO epochs before a gradient step whose minibatch has drifted more than this "
+             "(approximate KL) from the rollout policy (default 0: off; e.g. 0.02).")] = None,
     schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive | plateau.")] = None,
     distill_epochs: Annotated[int | None, typer.Option(
         help="Extra actor-only passes of the KL term over each batch's labelled steps (default 10).")] = None,
@@ -438,7 +441,8 @@ def train(
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
-             "entropy_coef": entropy_coef, "lr": lr, "schedule": schedule, "distill_epochs": distill_epochs,
+             "entropy_coef": entropy_coef, "lr": lr, "target_kl": target_kl, "schedule": schedule,
+             "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:

@@ -159,9 +159,23 @@ def test_the_adaptive_schedule_measures_the_teacher_first(tmp_path: Path):
 def test_bad_student_settings(tmp_path: Path):
     for kw, message in (({"actor": "brain"}, "unknown --actor 'brain'"),
                         ({"schedule": "cosine"}, "unknown --schedule 'cosine'"),
-                        ({"distill_epochs": -1}, "--distill-epochs must be >= 0")):
+                        ({"distill_epochs": -1}, "--distill-epochs must be >= 0"),
+                        ({"target_kl": -0.1}, "--target-kl must be >= 0")):
         with pytest.raises(UserError, match=message):
             Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path, **kw))
+
+
+def test_target_kl_stops_the_ppo_epochs_once_the_policy_has_moved_that_far(tmp_path: Path):
+    rows = {}
+    for target in (0.0, 1e-9, 10.0):
+        torch.manual_seed(0)
+        trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / str(target), target_kl=target, epochs=4,
+                                      minibatches=2, lr=1e-2, num_envs=4, rollout_steps=64))
+        rows[target] = trainer.iteration()
+    assert rows[0.0]["ppo_steps"] == 8       # off: every epoch, every minibatch
+    assert rows[10.0]["ppo_steps"] == 8      # never that far
+    assert rows[1e-9]["ppo_steps"] == 1      # any step moves it further: only the first is taken
+    assert rows[1e-9]["approx_kl"] == 0.0    # (measured before that step, from the rollout policy itself)
 
 
 def test_build_actor_shapes():

@@ -38,6 +38,9 @@ class TrainConfig:
     gamma: float = 0.99               # [M]
     gae_lambda: float = 0.95          # [M]
     clip: float = 0.2                 # [M], value clipped too
+    target_kl: float = 0.0            # stop a batch's PPO epochs before the gradient step whose minibatch is
+    #                                   further than this from the rollout policy (approx. KL; SB3's and
+    #                                   CleanRL's --target-kl); 0: off [O]
     entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
     #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
@@ -110,6 +113,8 @@ def check(config: TrainConfig) -> None:
                  "chunk_length"):
         if getattr(config, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1.")
+    if config.target_kl < 0:
+        raise UserError("--target-kl must be >= 0; 0 turns it off.")
     if config.distill_epochs < 0:
         raise UserError("--distill-epochs must be >= 0.")
     if config.actor not in ACTORS:

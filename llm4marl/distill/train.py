@@ -317,10 +317,12 @@ class Trainer:
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                   "clip_fraction", "kl_to_teacher", "advisor_weight")}
-        count = 0
+        count, stopped = 0, False
         params = [*self.actor.parameters(), *self.critic.parameters()]
         advisor = cfg.advisor > 0 and coef > 0
         for _ in range(cfg.epochs):
+            if stopped:
+                break
             for minibatch in batch.minibatches(cfg.minibatches):
                 if advisor:
                     idx, logp_all, aux_logp = batch.log_probs_with_aux(minibatch)
@@ -335,6 +337,9 @@ class Trainer:
                     weights = mine if weights is None else weights * mine
                 policy_loss, approx_kl, clip_frac = ppo_policy_loss(new_logp, old_logp[idx], adv[idx], cfg.clip,
                                                                     weights)
+                if cfg.target_kl > 0 and count > 0 and float(approx_kl) > cfg.target_kl:
+                    stopped = True  # this batch moved the policy far enough (--target-kl)
+                    break
                 entropy = -(logp_all.exp() * logp_all).sum(-1).mean()
                 values = self.critic(critic_in[idx])
                 if jumped:
@@ -356,6 +361,7 @@ class Trainer:
                     sums[k] += float(v.detach())
                 count += 1
         out = {k: v / count for k, v in sums.items()}
+        out["ppo_steps"] = float(count)
         if not has_t.any():
             out["kl_to_teacher"] = math.nan
         if not (advisor and has_t.any()):
@@ -575,7 +581,7 @@ METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_re
                   "kl_to_teacher", "kl_after_distill", "advisor_weight", "teacher_coef", "jump_start",
                   "teacher_acted", "teacher_return",
                   "label_hit_rate", "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
-                  "clip_fraction", "eval_success_rate", "eval_mean_return", "eval_episode_length")
+                  "clip_fraction", "ppo_steps", "eval_success_rate", "eval_mean_return", "eval_episode_length")
 
 
 def _write_metrics(path: Path, rows: list[dict[str, float]]) -> None:
