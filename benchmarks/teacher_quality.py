@@ -3,10 +3,13 @@ and per debate round, beside the always-explore and uniform baselines.
 
 Collects fresh exploratory datasets (skills policy, seeds the prompts have never seen), takes up to
 ``--contexts`` distinct joint situations per env, drops any agent text that appears verbatim in a
-template's worked examples, labels them with every style, and reports top-1 agreement with the
+measured template's worked examples, labels them with every style, and reports top-1 agreement with the
 chooser's most frequent option and the mean probability given to it (see llm4marl.pipeline.quality).
 
     python benchmarks/teacher_quality.py [--contexts 12] [--model PATH] [--text 2] [--out results.json]
+
+Each style's round-1 mean P is also reported at ``--temperatures`` (what ``train --teacher-temperature``
+makes of the same labels; top-1 does not move), and its round-1 distributions are kept in the JSON.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import time
 from pathlib import Path
 
 from llm4marl.datasets.store import Dataset
+from llm4marl.distill.teacher import sharpen
 from llm4marl.envs import resolve
 from llm4marl.pipeline.backends import LlamaCppBackend
 from llm4marl.pipeline.collect import CollectConfig, collect
@@ -70,15 +74,20 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=1000, help="collect seed (another seed: fresh situations)")
     parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: all cores)")
     parser.add_argument("--text", type=int, default=1, help="text version of the collected situations (1 or 2)")
     parser.add_argument("--envs", nargs="*", default=list(ENVS), help="envs to measure on (default: all five)")
     parser.add_argument("--styles", nargs="*", default=None, help="labels of STYLES to run (default: all)")
+    parser.add_argument("--temperatures", type=float, nargs="*", default=[0.5, 0.25],
+                        help="also report mean P of round 1 sharpened to these teacher temperatures")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     args = parser.parse_args()
 
-    backend = LlamaCppBackend(args.model)
+    backend = LlamaCppBackend(args.model, n_threads=args.threads)
     run = [style for style in STYLES if not args.styles or style[0] in args.styles]
-    examples = example_texts([template for _, template, *_ in run if template not in BUILTIN])
+    # every measured template's examples, not only those run: which situations are measured must not
+    # depend on --styles, so runs of different styles compare on the same pairs
+    examples = example_texts([template for _, template, *_ in STYLES if template not in BUILTIN])
     work = []  # (env, dataset, task, [(cid, texts, options)])
     tmp = Path(tempfile.mkdtemp())
     for env in args.envs:
@@ -127,11 +136,18 @@ def main() -> None:
                **{f"per env (round {r})": {env: vars(agreement(d, targets)) for env, d in per_env[r].items()}
                   for r in (1, 2)},
                "seconds": time.perf_counter() - started}
+        # train --teacher-temperature T on these labels: top-1 unchanged, mean P moves
+        row["round 1 at temperature"] = {
+            str(t): vars(agreement({k: (o, sharpen(p, t)) for k, (o, p) in per_round[1].items()}, targets))
+            for t in args.temperatures}
+        row["pairs (round 1)"] = [[cid, a, list(o), list(p)] for (cid, a), (o, p) in sorted(per_round[1].items())]
         results["styles"][label] = row
         print(f"{label:<44} top-1 {row['round 1']['top1']:.3f} / {row['round 2']['top1']:.3f} / "
               f"{row['mean of rounds']['top1']:.3f}   mean P(oracle) {row['round 1']['mean_p']:.3f} / "
               f"{row['round 2']['mean_p']:.3f} / {row['mean of rounds']['mean_p']:.3f}   ({row['seconds']:.0f}s)",
               flush=True)
+        print(" " * 44 + " mean P(oracle), round 1, at temperature " + ", ".join(
+            f"{t}: {v['mean_p']:.3f}" for t, v in row["round 1 at temperature"].items()), flush=True)
         if args.out:
             args.out.write_text(json.dumps(results, indent=2))
     best = max(results["styles"].items(), key=lambda kv: (kv[1]["round 1"]["top1"], kv[1]["round 1"]["mean_p"]))

@@ -386,6 +386,9 @@ def train(
     teacher: Annotated[str | None, typer.Option(
         help="labels | uniform | oracle | oracle:P (default: labels with --labels, else none).")] = None,
     teacher_coef: Annotated[float | None, typer.Option(help="lambda_0 of the KL term; 0 = plain MAPPO.")] = None,
+    teacher_temperature: Annotated[float | None, typer.Option(
+        help="Raise the teacher's option probabilities to 1/T and renormalise: below 1 sharpens an unsure "
+             "teacher (default 1: as labelled).")] = None,
     anneal_steps: Annotated[int | None, typer.Option(
         help="Env steps over which lambda decays to 0 (default: a tenth of --total-steps).")] = None,
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
@@ -399,6 +402,9 @@ def train(
         help="PPO minibatches per epoch (default 1; 4 learns the multi-agent envs in fewer env steps).")] = None,
     entropy_coef: Annotated[float | None, typer.Option(help="Entropy bonus (default 0; MAPPO's is 0.01).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam step size (default 5e-4).")] = None,
+    anneal_lr: Annotated[bool | None, typer.Option(
+        "--anneal-lr/--no-anneal-lr", help="The PPO step size linear from --lr to 0 at --total-steps, as "
+        "CleanRL does (default: off).")] = None,
     target_kl: Annotated[float | None, typer.Option(
         help="Stop a batch's PPO epochs before a gradient step whose minibatch has drifted more than this "
              "(approximate KL) from the rollout policy (default 0: off; e.g. 0.02).")] = None,
@@ -439,9 +445,11 @@ def train(
         except (OSError, tomllib.TOMLDecodeError) as e:
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
+             "teacher_temperature": teacher_temperature,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
-             "entropy_coef": entropy_coef, "lr": lr, "target_kl": target_kl, "schedule": schedule,
+             "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,
+             "schedule": schedule,
              "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}
     settings.update({k: v for k, v in flags.items() if v is not None})

@@ -17,7 +17,7 @@ from llm4marl.distill.losses import (
     ppo_policy_loss,
 )
 from llm4marl.distill.schedules import linear as teacher_coef
-from llm4marl.distill.teacher import TeacherPolicy, parse_teacher
+from llm4marl.distill.teacher import TeacherPolicy, parse_teacher, sharpen
 from llm4marl.distill.train import METRICS, TrainConfig, train
 from llm4marl.envs import make
 from llm4marl.errors import UserError
@@ -116,6 +116,28 @@ def test_teacher_sources():
     table = {(tracker.context_id, 0): (tracker.options[0], [1.0] + [0.0] * (len(tracker.options[0]) - 1))}
     labels = TeacherPolicy("labels", table)
     assert labels.distribution(tracker, 0) is not None and labels.distribution(tracker, 1) is None
+
+
+def test_teacher_temperature_sharpens_and_softens():
+    assert sharpen([0.5, 0.3, 0.2, 0.0], 1.0) == [0.5, 0.3, 0.2, 0.0]
+    sharp = sharpen([0.5, 0.3, 0.2, 0.0], 0.5)  # squares, renormalised
+    assert sharp == pytest.approx([0.25 / 0.38, 0.09 / 0.38, 0.04 / 0.38, 0.0])
+    soft = sharpen([0.5, 0.3, 0.2, 0.0], 1e6)  # towards uniform over the options the teacher allows
+    assert soft == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.0], abs=1e-5)
+    env = make("RedBlueDoors-6x6")
+    obs, _ = env.reset(seed=0)
+    tracker = SituationTracker(env)
+    tracker.reset(obs)
+    options = tracker.options[0]
+    probs = [0.6] + [0.4 / (len(options) - 1)] * (len(options) - 1)
+    table = {(tracker.context_id, 0): (options, probs)}
+    _, sharpened = TeacherPolicy("labels", table, temperature=0.25).option_probs(tracker, 0)
+    assert sharpened[0] > 0.95 and sum(sharpened) == pytest.approx(1.0)
+    assert TeacherPolicy("labels", table).option_probs(tracker, 0) == (options, probs)  # as labelled
+    _, half = TeacherPolicy("oracle:0.5", temperature=0.5).option_probs(tracker, 0)
+    assert max(half) > 0.5 + 0.5 / len(options)  # the chooser's option gains
+    with pytest.raises(UserError, match="--teacher-temperature must be > 0"):
+        TeacherPolicy("uniform", temperature=0.0)
 
 
 TINY = {"num_envs": 2, "rollout_steps": 32, "epochs": 2, "eval_every": 2, "eval_episodes": 2}

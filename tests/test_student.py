@@ -178,6 +178,31 @@ def test_target_kl_stops_the_ppo_epochs_once_the_policy_has_moved_that_far(tmp_p
     assert rows[1e-9]["approx_kl"] == 0.0    # (measured before that step, from the rollout policy itself)
 
 
+def test_anneal_lr_falls_linearly_to_zero_and_resumes_exactly(tmp_path: Path):
+    kw = {**TINY, "anneal_lr": True, "lr": 1e-3}
+    trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "t", total_steps=4 * 64, **kw))
+    lrs = []
+    for _ in range(4):
+        trainer.iteration()
+        lrs.append(trainer.optim.param_groups[0]["lr"])
+    assert lrs == pytest.approx([1e-3, 0.75e-3, 0.5e-3, 0.25e-3])  # set before each iteration's update
+
+    def stop(row: dict, total: int) -> None:
+        if row["iteration"] == 2:
+            raise KeyboardInterrupt  # as Ctrl-C does, after the iteration is saved
+
+    full = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "full", total_steps=4 * 64, **kw))
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "cut", total_steps=4 * 64, **kw), on_iteration=stop)
+    resumed = train(TrainConfig(env="-", out=tmp_path / "cut", total_steps=4 * 64), resume=True)
+    drop = ("sps", "seconds")
+    assert _nan_equal([{k: v for k, v in r.items() if k not in drop} for r in full.metrics],
+                      [{k: v for k, v in r.items() if k not in drop} for r in resumed.metrics])
+    plain = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "plain", total_steps=4 * 64,
+                              **{**kw, "anneal_lr": False}))
+    assert plain.metrics[-1]["policy_loss"] != full.metrics[-1]["policy_loss"]  # the setting is used
+
+
 def test_build_actor_shapes():
     env = make("LockedHallway-2Rooms")
     env.reset(seed=0)

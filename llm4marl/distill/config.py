@@ -26,6 +26,7 @@ class TrainConfig:
     labels: Path | None = None        # a labelled dataset of the same env (stage two)
     teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
     teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
+    teacher_temperature: float = 1.0  # the teacher's option probabilities ** (1/T), renormalised; <1 sharpens [O]
     anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
     total_steps: int = 500_000        # env steps [O]
     num_envs: int = 16                # [P]
@@ -34,6 +35,7 @@ class TrainConfig:
     minibatches: int = 1              # [M] (4: multi-agent tasks learn faster per env step, DoorKey ends less
     #                                   stable; docs/results.md, "The student")
     lr: float = 5e-4                  # [M]
+    anneal_lr: bool = False           # the PPO step size linear from lr to 0 at total_steps (CleanRL's default) [O]
     adam_eps: float = 1e-5            # [M]
     gamma: float = 0.99               # [M]
     gae_lambda: float = 0.95          # [M]
@@ -127,6 +129,8 @@ def check(config: TrainConfig) -> None:
         raise UserError("--jump-start (steps the teacher acts at each episode's start) must be >= 0; 0 turns it off.")
     if config.jump_start > 0 and (config.teacher_kind is None or config.teacher_coef == 0):
         raise UserError("--jump-start needs a teacher to act: give --labels or --teacher, and --teacher-coef > 0.")
+    if not config.teacher_temperature > 0:
+        raise UserError("--teacher-temperature must be > 0 (1: the teacher as labelled; below 1 sharpens it).")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

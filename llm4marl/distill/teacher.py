@@ -9,6 +9,9 @@ its action). Sources:
 - ``oracle`` (a control): the scripted chooser's option;
 - ``oracle:P`` (a control of known accuracy): the chooser's option with probability P, else uniform
   over the admissible options.
+
+With a temperature T != 1 every source's p_k becomes p_k^(1/T), renormalised (T < 1 sharpens the
+teacher, T > 1 softens it; argmax and zeros unchanged): the stored labels stay as the LLM gave them.
 """
 
 from __future__ import annotations
@@ -50,9 +53,12 @@ def parse_teacher(kind: str) -> tuple[str, float]:
 class TeacherPolicy:
     def __init__(self, kind: str,
                  table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None,
-                 text_version: int = 1) -> None:
+                 text_version: int = 1, temperature: float = 1.0) -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
+        if not temperature > 0:
+            raise UserError(f"--teacher-temperature must be > 0 (1: the teacher as labelled), not {temperature}.")
+        self.temperature = temperature
         #: the text version of the labels' context ids: trackers that look labels up must use it
         self.text_version = text_version
         if self.source == "labels" and table is None:
@@ -62,14 +68,15 @@ class TeacherPolicy:
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
         if self.source == "labels":
-            return self.table.get((tracker.context_id, a))
+            found = self.table.get((tracker.context_id, a))
+            return None if found is None else (found[0], sharpen(found[1], self.temperature))
         options = tracker.options[a]
         uniform = [1.0 / len(options)] * len(options)
         if self.source == "uniform":
             return options, uniform
         chosen = tracker.oracle[a]
         probs = [(1.0 - self.p) * u + (self.p if o == chosen else 0.0) for o, u in zip(options, uniform, strict=True)]
-        return options, probs
+        return options, sharpen(probs, self.temperature)
 
     def distribution(self, tracker: SituationTracker, a: int) -> np.ndarray | None:
         """pi_T(.|s) over the primitive actions for agent ``a``, or None without a teacher here."""
@@ -99,6 +106,17 @@ class TeacherPolicy:
         if coded is not None or self.source != "labels":  # a missing label may be refreshed later
             self._coded[key] = coded
         return coded
+
+
+def sharpen(probs: Sequence[float], temperature: float) -> Sequence[float]:
+    """``probs`` ** (1 / temperature), renormalised; zeros stay zero, ``probs`` itself at temperature 1."""
+    if temperature == 1.0:
+        return probs
+    p = np.asarray(probs, dtype=np.float64)
+    live = p > 0
+    logits = np.where(live, np.log(np.where(live, p, 1.0)) / temperature, -np.inf)
+    out = np.exp(logits - logits.max())
+    return (out / out.sum()).tolist()
 
 
 _MISSING = object()

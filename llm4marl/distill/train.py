@@ -88,8 +88,8 @@ class Trainer:
         if kind == "labels" and config.labels is not None:
             table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
             text_version = Dataset.open(config.labels).text_version
-        self.teacher = (TeacherPolicy(kind, table, text_version) if kind is not None and config.teacher_coef > 0
-                        else None)
+        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature)
+                        if kind is not None and config.teacher_coef > 0 else None)
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
             self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts,
@@ -207,6 +207,9 @@ class Trainer:
         started = time.perf_counter()
         T, B = cfg.rollout_steps, cfg.num_envs * self.n_agents
         coef, horizon = self._coef(), self._jump_horizon()
+        if cfg.anneal_lr:  # CleanRL's: linear to 0 at total_steps (a function of env_steps: resume stays exact)
+            for group in self.optim.param_groups:
+                group["lr"] = cfg.lr * max(0.0, 1.0 - self.env_steps / cfg.total_steps)
         tracking = self._tracking
         buf_actor = np.zeros((T, B, self.actor_input.dim), np.float32)
         buf_critic = np.zeros((T, B, self.critic_input.dim), np.float32)
