@@ -241,8 +241,10 @@ def settings_differ(cfg: Any) -> str | None:
     saved_path = cfg.out / "config.json"
     if not saved_path.is_file():
         return None
-    saved, wanted = TrainConfig.from_json(json.loads(saved_path.read_text())).to_json(), cfg.to_json()
-    differ = sorted(k for k in wanted if k not in ("out", "total_steps", "env_kwargs") and saved[k] != wanted[k])
+    raw = json.loads(saved_path.read_text())  # one from before threads were recorded ran here with 1: not compared
+    saved, wanted = TrainConfig.from_json(raw).to_json(), cfg.to_json()
+    ignored = {"out", "total_steps", "env_kwargs"} | ({"threads"} if "threads" not in raw else set())
+    differ = sorted(k for k in wanted if k not in ignored and saved[k] != wanted[k])
     if not differ:
         return None
     return (f"{cfg.out} was trained with other settings than this table asks for ("
@@ -289,7 +291,7 @@ def main() -> None:
             uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
                                                                    settings.get("teacher_coef", 1.0) > 0)
             for seed in exp["seeds"]:
-                cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed,
+                cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed, "threads": 1,
                        "label": m["label"], "labels": str(path) if uses_labels else None,
                        "teacher_id": teacher_id if uses_labels else None, **settings}
                 if not uses_labels:

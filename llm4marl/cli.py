@@ -418,7 +418,13 @@ def train(
     jump_start: Annotated[int | None, typer.Option(
         help="Jump-Start RL: the teacher acts for the first H steps of every episode, H shrinking to 0 at "
              "--anneal-steps; those steps train the KL term only (default 0: off).")] = None,
-    seed: Annotated[int | None, typer.Option("--seed", "-s", help="Seed: the same seed, the same run.")] = None,
+    seed: Annotated[int | None, typer.Option(
+        "--seed", "-s", help="Seed: the same seed and --threads on the same machine, the same run.")] = None,
+    value_clip: Annotated[bool | None, typer.Option(
+        "--value-clip/--no-value-clip",
+        help="Clip the critic's value around the rollout's by the PPO clip (default: on, MAPPO's).")] = None,
+    threads: Annotated[int | None, typer.Option(
+        help="Torch threads (default: torch's, the cores); recorded in config.json, kept by --resume.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
     aggregate: Annotated[str | None, typer.Option(
@@ -449,6 +455,7 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,
+             "threads": threads, "value_clip": value_clip,
              "schedule": schedule,
              "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}

@@ -65,6 +65,8 @@ def test_clipped_value_loss_takes_the_worse_error():
     # Huber beyond delta is linear
     assert clipped_value_loss(torch.tensor([0.0]), old, torch.tensor([30.0]), 0.2, 10.0).item() == \
         pytest.approx(10 * (30 - 5))
+    # no clip (--no-value-clip): the plain error, so the critic may follow the return at once
+    assert clipped_value_loss(torch.tensor([0.9]), old, ret, None).item() == pytest.approx(0.5 * 0.1 ** 2)
 
 
 def test_kl_is_a_mean_over_labelled_steps():

@@ -178,6 +178,29 @@ def test_target_kl_stops_the_ppo_epochs_once_the_policy_has_moved_that_far(tmp_p
     assert rows[1e-9]["approx_kl"] == 0.0    # (measured before that step, from the rollout policy itself)
 
 
+def test_threads_are_recorded_and_kept_by_resume(tmp_path: Path):
+    """Float sums, so a run's every figure, depend on torch's thread count: config.json records the
+    count used, and a resumed run trains with it whatever the resuming process had."""
+    before = torch.get_num_threads()
+
+    def stop(row: dict, total: int) -> None:
+        raise KeyboardInterrupt  # after the first iteration is saved
+
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "cut", total_steps=2 * 64, threads=1, **TINY),
+                  on_iteration=stop)
+        assert json.loads((tmp_path / "cut" / "config.json").read_text())["threads"] == 1
+        torch.set_num_threads(2)
+        assert TrainConfig(env="SimpleDoorKey", out=tmp_path / "x").threads == 2  # unset: torch's, resolved
+        train(TrainConfig(env="-", out=tmp_path / "cut", total_steps=2 * 64), resume=True)
+        assert torch.get_num_threads() == 1
+        with pytest.raises(UserError, match="--threads"):
+            Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "y", threads=0))
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_anneal_lr_falls_linearly_to_zero_and_resumes_exactly(tmp_path: Path):
     kw = {**TINY, "anneal_lr": True, "lr": 1e-3}
     trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "t", total_steps=4 * 64, **kw))
@@ -201,6 +224,15 @@ def test_anneal_lr_falls_linearly_to_zero_and_resumes_exactly(tmp_path: Path):
     plain = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "plain", total_steps=4 * 64,
                               **{**kw, "anneal_lr": False}))
     assert plain.metrics[-1]["policy_loss"] != full.metrics[-1]["policy_loss"]  # the setting is used
+
+
+def test_no_value_clip_is_used_and_recorded(tmp_path: Path):
+    kw = {**TINY, "epochs": 4, "lr": 3e-3}
+    clipped = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "c", total_steps=2 * 64, **kw))
+    free = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "f", total_steps=2 * 64, value_clip=False, **kw))
+    # the first batch is the same; over its epochs the value moves past the clip, where the losses part
+    assert clipped.metrics[0]["value_loss"] != free.metrics[0]["value_loss"]
+    assert json.loads((tmp_path / "f" / "config.json").read_text())["value_clip"] is False
 
 
 def test_build_actor_shapes():

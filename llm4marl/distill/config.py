@@ -46,6 +46,8 @@ class TrainConfig:
     entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
     #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
+    value_clip: bool = True           # [M] the value clipped around the rollout's by ``clip``; off: the plain
+    #                                   Huber loss (SB3's default), the critic free to follow a falling return
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
     hidden: int = 128                 # [S] (MAPPO: 64)
@@ -60,6 +62,8 @@ class TrainConfig:
     #                                   shrinking linearly to 0 at anneal_steps; its steps train the KL term only [O]
     schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau (distill/schedules.py) [O]
     seed: int = 0
+    threads: int | None = None        # torch threads; None: torch's default (the cores). Float sums, so every
+    #                                   figure, depend on it: recorded resolved, a resumed run keeps it [O]
     eval_every: int = 10              # iterations between greedy evaluations [O]
     eval_episodes: int = 20           # fixed seeds [O]
     teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
@@ -72,6 +76,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.anneal_steps is None:  # recorded resolved in config.json, so a resumed run keeps it
             object.__setattr__(self, "anneal_steps", self.total_steps // 10)
+        if self.threads is None:
+            import torch
+
+            object.__setattr__(self, "threads", torch.get_num_threads())
 
     @property
     def group(self) -> str:
@@ -115,6 +123,8 @@ def check(config: TrainConfig) -> None:
                  "chunk_length"):
         if getattr(config, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1.")
+    if config.threads is not None and config.threads < 1:
+        raise UserError("--threads must be at least 1.")
     if config.target_kl < 0:
         raise UserError("--target-kl must be >= 0; 0 turns it off.")
     if config.distill_epochs < 0:

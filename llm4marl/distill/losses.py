@@ -49,17 +49,15 @@ def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a <= delta, 0.5 * x * x, delta * (a - 0.5 * delta))
 
 
-def clipped_value_loss(values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, clip: float,
+def clipped_value_loss(values: torch.Tensor, old_values: torch.Tensor, returns: torch.Tensor, clip: float | None,
                        huber_delta: float | None = None) -> torch.Tensor:
     """MAPPO's value loss: the worse of the unclipped and the clipped (around the old value) error,
-    squared or Huber, averaged."""
+    squared or Huber, averaged; ``clip`` None: the unclipped error alone."""
+    loss = (lambda e: 0.5 * e.pow(2)) if huber_delta is None else (lambda e: huber(e, huber_delta))
+    if clip is None:
+        return loss(returns - values).mean()
     clipped = old_values + (values - old_values).clamp(-clip, clip)
-    err, err_clipped = returns - values, returns - clipped
-    if huber_delta is None:
-        a, b = 0.5 * err.pow(2), 0.5 * err_clipped.pow(2)
-    else:
-        a, b = huber(err, huber_delta), huber(err_clipped, huber_delta)
-    return torch.max(a, b).mean()
+    return torch.max(loss(returns - values), loss(returns - clipped)).mean()
 
 
 def kl_per_step(teacher_probs: torch.Tensor, student_logp: torch.Tensor) -> torch.Tensor:

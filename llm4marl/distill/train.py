@@ -94,6 +94,7 @@ class Trainer:
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
             self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts,
                                          config.aggregate)
+        torch.set_num_threads(config.threads)  # the bits of every result depend on it (config.py)
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
@@ -349,7 +350,8 @@ class Trainer:
                     values, value_idx = values[own[idx] > 0], idx[own[idx] > 0]
                 else:
                     value_idx = idx
-                value_loss = (clipped_value_loss(values, old_val_n[value_idx], returns_n[value_idx], cfg.clip,
+                value_clip = cfg.clip if cfg.value_clip else None
+                value_loss = (clipped_value_loss(values, old_val_n[value_idx], returns_n[value_idx], value_clip,
                                                  cfg.huber_delta) if len(value_idx) else values.sum() * 0.0)
                 kl = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
                 imitation = kl
