@@ -69,6 +69,18 @@ def test_clipped_value_loss_takes_the_worse_error():
     assert clipped_value_loss(torch.tensor([0.9]), old, ret, None).item() == pytest.approx(0.5 * 0.1 ** 2)
 
 
+def test_critic_fit_is_cleanrl_explained_variance():
+    from llm4marl.distill.train import _critic_fit
+
+    returns = torch.tensor([0.0, 1.0, 2.0, 3.0])
+    assert _critic_fit(returns.clone(), returns)["explained_variance"] == pytest.approx(1.0)   # exact values
+    flat = _critic_fit(torch.full((4,), 1.5), returns)                                         # the mean alone
+    assert flat["explained_variance"] == pytest.approx(0.0)
+    assert (flat["value_mean"], flat["return_mean"]) == pytest.approx((1.5, 1.5))
+    assert _critic_fit(-returns, returns)["explained_variance"] < 0  # worse than the mean
+    assert math.isnan(_critic_fit(torch.ones(4), torch.ones(4))["explained_variance"])  # no variance to explain
+
+
 def test_kl_is_a_mean_over_labelled_steps():
     teacher = torch.tensor([[0.5, 0.5, 0.0], [1.0, 0.0, 0.0], [0.2, 0.3, 0.5]])
     student = torch.log_softmax(torch.tensor([[0.0, 1.0, 2.0], [1.0, 1.0, 1.0], [3.0, 0.0, 0.0]]), -1)

@@ -247,8 +247,10 @@ def test_build_actor_shapes():
 
 def test_metrics_hold_the_new_columns(tmp_path: Path):
     train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", total_steps=64, teacher="oracle", **TINY))
-    cols = pq.read_table(tmp_path / "r" / METRICS).column_names
-    assert {"kl_after_distill", "teacher_return", "seconds"} <= set(cols)
+    table = pq.read_table(tmp_path / "r" / METRICS)
+    assert {"kl_after_distill", "teacher_return", "seconds", "value_mean", "return_mean",
+            "explained_variance"} <= set(table.column_names)
+    assert not math.isnan(table["return_mean"][0].as_py())
 
 
 def test_the_defaults_are_the_measured_student(tmp_path: Path):

@@ -277,7 +277,9 @@ class Trainer:
             last_value = self.value_norm.denormalise(self.critic(torch.from_numpy(last_critic)))
         tensors = {k: torch.from_numpy(v) for k, v in buf.items()}
         adv, returns = gae(tensors["rew"], tensors["val"], tensors["done"], last_value, cfg.gamma, cfg.gae_lambda)
-        self.value_norm.update(returns[(tensors["alive"] > 0) & (tensors["own"] > 0)])
+        mine = (tensors["alive"] > 0) & (tensors["own"] > 0)
+        self.value_norm.update(returns[mine])
+        critic = _critic_fit(tensors["val"][mine], returns[mine])
         new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and coef > 0 else 0
         stats = self._update(torch.from_numpy(buf_actor), torch.from_numpy(buf_critic), tensors, adv, returns,
                              torch.from_numpy(buf_teacher), coef, buf_hidden)
@@ -298,7 +300,7 @@ class Trainer:
             "teacher_coef": coef, "jump_start": horizon, "teacher_acted": teacher_acted,
             "label_hit_rate": hits / asked if asked else math.nan,
             "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, "seconds": seconds,
-            "teacher_return": self.teacher_return, **stats,
+            "teacher_return": self.teacher_return, **critic, **stats,
         }
 
     def _update(self, actor_in: torch.Tensor, critic_in: torch.Tensor, buf: dict[str, torch.Tensor],
@@ -582,8 +584,19 @@ class _Refresher:
         return len(run.results)
 
 
+def _critic_fit(values: torch.Tensor, returns: torch.Tensor) -> dict[str, float]:
+    """How well the critic's values (at rollout) fit the batch's return targets: their means and
+    CleanRL's explained variance, 1 - Var(returns - values) / Var(returns)."""
+    if returns.numel() < 2:
+        return {"value_mean": math.nan, "return_mean": math.nan, "explained_variance": math.nan}
+    var = float(returns.var())
+    return {"value_mean": float(values.mean()), "return_mean": float(returns.mean()),
+            "explained_variance": 1.0 - float((returns - values).var()) / var if var > 0 else math.nan}
+
+
 METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_return", "episode_length",
-                  "kl_to_teacher", "kl_after_distill", "advisor_weight", "teacher_coef", "jump_start",
+                  "value_mean", "return_mean", "explained_variance", "kl_to_teacher", "kl_after_distill",
+                  "advisor_weight", "teacher_coef", "jump_start",
                   "teacher_acted", "teacher_return",
                   "label_hit_rate", "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
                   "clip_fraction", "ppo_steps", "eval_success_rate", "eval_mean_return", "eval_episode_length")
