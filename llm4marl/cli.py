@@ -420,6 +420,9 @@ def train(
              "--anneal-steps; those steps train the KL term only (default 0: off).")] = None,
     seed: Annotated[int | None, typer.Option(
         "--seed", "-s", help="Seed: the same seed and --threads on the same machine, the same run.")] = None,
+    adv_norm: Annotated[bool | None, typer.Option(
+        "--adv-norm/--no-adv-norm",
+        help="Normalise each batch's advantages to unit std (default: on, MAPPO's).")] = None,
     value_clip: Annotated[bool | None, typer.Option(
         "--value-clip/--no-value-clip",
         help="Clip the critic's value around the rollout's by the PPO clip (default: on, MAPPO's).")] = None,
@@ -455,7 +458,7 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,
-             "threads": threads, "value_clip": value_clip,
+             "threads": threads, "value_clip": value_clip, "adv_norm": adv_norm,
              "schedule": schedule,
              "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}

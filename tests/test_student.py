@@ -226,6 +226,15 @@ def test_anneal_lr_falls_linearly_to_zero_and_resumes_exactly(tmp_path: Path):
     assert plain.metrics[-1]["policy_loss"] != full.metrics[-1]["policy_loss"]  # the setting is used
 
 
+def test_no_adv_norm_leaves_the_advantages_as_gae_gives_them(tmp_path: Path):
+    # lr 0, one epoch: the ratio is 1, so the policy loss is minus the mean advantage
+    kw = {**TINY, "lr": 0.0, "teacher_coef": 0.0}
+    normed = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "n", **kw)).iteration()
+    raw = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", adv_norm=False, **kw)).iteration()
+    assert normed["policy_loss"] == pytest.approx(0.0, abs=1e-6)  # zero-mean advantages
+    assert abs(raw["policy_loss"]) > 1e-4
+
+
 def test_no_value_clip_is_used_and_recorded(tmp_path: Path):
     kw = {**TINY, "epochs": 4, "lr": 3e-3}
     clipped = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "c", total_steps=2 * 64, **kw))

@@ -46,6 +46,8 @@ class TrainConfig:
     entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
     #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
+    adv_norm: bool = True             # [M] advantages to zero mean, unit std per batch; off: as GAE gives them,
+    #                                   so a batch whose rewards have vanished moves the policy little
     value_clip: bool = True           # [M] the value clipped around the rollout's by ``clip``; off: the plain
     #                                   Huber loss (SB3's default), the critic free to follow a falling return
     max_grad_norm: float = 10.0       # [M]
