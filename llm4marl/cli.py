@@ -420,9 +420,10 @@ def train(
              "--anneal-steps; those steps train the KL term only (default 0: off).")] = None,
     seed: Annotated[int | None, typer.Option(
         "--seed", "-s", help="Seed: the same seed and --threads on the same machine, the same run.")] = None,
-    adv_norm: Annotated[bool | None, typer.Option(
-        "--adv-norm/--no-adv-norm",
-        help="Normalise each batch's advantages to unit std (default: on, MAPPO's).")] = None,
+    adv_norm: Annotated[str | None, typer.Option(
+        help="Advantage scaling: batch (zero mean, unit std per batch; MAPPO's, the default) | return (divided "
+             "by the return's running std) | off (as GAE gives them).")] = None,
+    no_adv_norm: Annotated[bool, typer.Option("--no-adv-norm", hidden=True, help="= --adv-norm off.")] = False,
     value_clip: Annotated[bool | None, typer.Option(
         "--value-clip/--no-value-clip",
         help="Clip the critic's value around the rollout's by the PPO clip (default: on, MAPPO's).")] = None,
@@ -462,6 +463,8 @@ def train(
              "schedule": schedule,
              "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}
+    if no_adv_norm:
+        flags["adv_norm"] = "off"
     settings.update({k: v for k, v in flags.items() if v is not None})
     if env_arg:
         settings["env_kwargs"] = _parse_env_args(env_arg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -78,3 +79,9 @@ def test_train_through_the_cli(tmp_path: Path):
     bad = runner.invoke(app, ["train", "--env", "RedBlueDoors-6x6", "--teacher", "genius",
                               "--out", str(tmp_path / "b")])
     assert bad.exit_code == 2 and "unknown --teacher 'genius'" in bad.output
+    for flags, want in ((["--adv-norm", "return"], "return"), (["--no-adv-norm"], "off")):  # (the old spelling)
+        out = tmp_path / want
+        ok = runner.invoke(app, ["train", "--env", "RedBlueDoors-6x6", "--teacher", "uniform", "--total-steps", "32",
+                                 "--config", str(config), "--out", str(out), *flags])
+        assert ok.exit_code == 0, ok.output
+        assert json.loads((out / "config.json").read_text())["adv_norm"] == want

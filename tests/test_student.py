@@ -13,7 +13,7 @@ import torch
 
 from llm4marl.distill import schedules
 from llm4marl.distill.actors import REVISITS, MapInput, RevisitsInput, ViewInput, build_actor, observe
-from llm4marl.distill.config import TrainConfig
+from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.evaluate import evaluate_run
 from llm4marl.distill.networks import CELL
 from llm4marl.distill.train import METRICS, Trainer, train
@@ -233,6 +233,19 @@ def test_no_adv_norm_leaves_the_advantages_as_gae_gives_them(tmp_path: Path):
     raw = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", adv_norm=False, **kw)).iteration()
     assert normed["policy_loss"] == pytest.approx(0.0, abs=1e-6)  # zero-mean advantages
     assert abs(raw["policy_loss"]) > 1e-4
+    scaled = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "s", adv_norm="return", **kw))
+    row = scaled.iteration()  # the same rollout: its advantages over the running std of the return
+    std = (scaled.value_norm.var + 1e-8) ** 0.5
+    assert std != pytest.approx(1.0, abs=1e-3)
+    assert row["policy_loss"] * std == pytest.approx(raw["policy_loss"], rel=1e-5)
+
+
+def test_adv_norm_reads_the_old_on_off_form(tmp_path: Path):
+    assert TrainConfig(env="SimpleDoorKey", out=tmp_path, adv_norm=True).adv_norm == "batch"
+    old = {**TrainConfig(env="SimpleDoorKey", out=tmp_path).to_json(), "adv_norm": False}  # a 2026-12-18 config.json
+    assert TrainConfig.from_json(old).adv_norm == "off"
+    with pytest.raises(UserError, match="--adv-norm"):
+        check(TrainConfig(env="SimpleDoorKey", out=tmp_path, adv_norm="std"))
 
 
 def test_no_value_clip_is_used_and_recorded(tmp_path: Path):

@@ -46,8 +46,10 @@ class TrainConfig:
     entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
     #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
-    adv_norm: bool = True             # [M] advantages to zero mean, unit std per batch; off: as GAE gives them,
-    #                                   so a batch whose rewards have vanished moves the policy little
+    adv_norm: str = "batch"           # batch: advantages to zero mean, unit std per batch [M]; return: divided
+    #                                   by the running std of the return (the value normaliser's), so a batch
+    #                                   whose rewards have vanished is not scaled up; off: as GAE gives them
+    #                                   (True / False, as config.json held before: batch / off)
     value_clip: bool = True           # [M] the value clipped around the rollout's by ``clip``; off: the plain
     #                                   Huber loss (SB3's default), the critic free to follow a falling return
     max_grad_norm: float = 10.0       # [M]
@@ -76,6 +78,8 @@ class TrainConfig:
     label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
 
     def __post_init__(self) -> None:
+        if isinstance(self.adv_norm, bool):  # a config.json (or TOML) of when it was on / off
+            object.__setattr__(self, "adv_norm", "batch" if self.adv_norm else "off")
         if self.anneal_steps is None:  # recorded resolved in config.json, so a resumed run keeps it
             object.__setattr__(self, "anneal_steps", self.total_steps // 10)
         if self.threads is None:
@@ -114,6 +118,9 @@ class TrainConfig:
         return cls(**d)
 
 
+#: How each batch's advantages are scaled (``--adv-norm``).
+ADV_NORMS = ("batch", "return", "off")
+
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).
 _ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0}
@@ -133,6 +140,8 @@ def check(config: TrainConfig) -> None:
         raise UserError("--distill-epochs must be >= 0.")
     if config.actor not in ACTORS:
         raise UserError(f"unknown --actor {config.actor!r}; choose {', '.join(ACTORS)}.")
+    if config.adv_norm not in ADV_NORMS:
+        raise UserError(f"unknown --adv-norm {config.adv_norm!r}; choose {', '.join(ADV_NORMS)}.")
     if config.schedule not in SCHEDULES:
         raise UserError(f"unknown --schedule {config.schedule!r}; choose {', '.join(SCHEDULES)}.")
     if config.advisor < 0:

@@ -318,8 +318,10 @@ class Trainer:
             x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own))
         jumped = bool((own == 0).any())  # the teacher acted some steps: the PPO losses skip them
         mine = adv[own > 0] if jumped else adv
-        if len(mine) > 1 and cfg.adv_norm:  # (the teacher may have acted every step of the batch)
+        if cfg.adv_norm == "batch" and len(mine) > 1:  # (the teacher may have acted every step of the batch)
             adv = (adv - mine.mean()) / (mine.std() + 1e-8)
+        elif cfg.adv_norm == "return":  # in units of the return's running std: no batch scaled up on its own
+            adv = adv / (self.value_norm.var + 1e-8) ** 0.5
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                   "clip_fraction", "kl_to_teacher", "advisor_weight")}
