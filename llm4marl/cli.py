@@ -422,8 +422,7 @@ def train(
         "--seed", "-s", help="Seed: the same seed and --threads on the same machine, the same run.")] = None,
     adv_norm: Annotated[str | None, typer.Option(
         help="Advantage scaling: batch (zero mean, unit std per batch; MAPPO's, the default) | return (divided "
-             "by the return's running std) | batch-then-return (batch until the student's recent training success "
-             "first reaches 0.5, return after) | off (as GAE gives them).")] = None,
+             "by the return's running std) | off (as GAE gives them).")] = None,
     no_adv_norm: Annotated[bool, typer.Option("--no-adv-norm", hidden=True, help="= --adv-norm off.")] = False,
     value_clip: Annotated[bool | None, typer.Option(
         "--value-clip/--no-value-clip",

@@ -16,7 +16,6 @@ from llm4marl.distill.actors import REVISITS, MapInput, RevisitsInput, ViewInput
 from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.evaluate import evaluate_run
 from llm4marl.distill.networks import CELL
-from llm4marl.distill.runs import load_checkpoint
 from llm4marl.distill.train import METRICS, Trainer, train
 from llm4marl.envs import make
 from llm4marl.errors import UserError
@@ -238,39 +237,9 @@ def test_no_adv_norm_leaves_the_advantages_as_gae_gives_them(tmp_path: Path):
     row = scaled.iteration()  # the same rollout: its advantages over the running std of the return
     std = (scaled.value_norm.var + 1e-8) ** 0.5
     assert std != pytest.approx(1.0, abs=1e-3)
+    assert row["return_std"] == std  # the scales are logged, the advantages' as GAE gave them
+    assert normed["adv_std"] == raw["adv_std"] == row["adv_std"] > 0
     assert row["policy_loss"] * std == pytest.approx(raw["policy_loss"], rel=1e-5)
-
-
-def test_batch_then_return_switches_once_the_student_succeeds(tmp_path: Path):
-    kw = {**TINY, "lr": 0.0, "teacher_coef": 0.0}
-    # (one trainer at a time: each seeds the process's torch RNG when it is built)
-    batch = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "b", **kw)).iteration()
-    returned = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", adv_norm="return", **kw))
-    returned.iteration()
-    second = returned.iteration()
-    late = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "l", adv_norm="batch-then-return", **kw))
-    row = late.iteration()  # no success yet: per-batch normalisation, the same loss to the digit
-    assert (row["policy_loss"], row["adv_return_units"]) == (batch["policy_loss"], 0.0)
-    assert not late.adv_switched
-    late.student_success.update(0.6, 20)  # as if 20 episodes had just succeeded 60 % of the time
-    late.adv_switched = True
-    assert late.iteration()["policy_loss"] == pytest.approx(second["policy_loss"], rel=1e-5)
-    (tmp_path / "l").mkdir()
-    late.save(tmp_path / "l" / "checkpoint-latest.pt")
-    assert load_checkpoint(tmp_path / "l" / "checkpoint-latest.pt")["adv_switched"] is True  # resume keeps it
-
-
-def test_the_student_success_average_flips_the_switch(tmp_path: Path):
-    trainer = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path, adv_norm="batch-then-return",
-                                  **{**TINY, "teacher_coef": 0.0}))
-    trainer.student_success.update(0.49, 20)
-    assert trainer.iteration()["adv_return_units"] == 0.0
-    assert not trainer.adv_switched  # below 0.5: still per batch
-    trainer.student_success.update(1.0, 2)  # two more successes lift the average past 0.5
-    assert trainer.iteration()["adv_return_units"] == 0.0  # this batch was scaled before they counted
-    assert trainer.adv_switched
-    trainer.student_success.update(0.0, 20)  # the student falls back: the switch stays
-    assert trainer.iteration()["adv_return_units"] == 1.0
 
 
 def test_adv_norm_reads_the_old_on_off_form(tmp_path: Path):
@@ -304,7 +273,7 @@ def test_metrics_hold_the_new_columns(tmp_path: Path):
     train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", total_steps=64, teacher="oracle", **TINY))
     table = pq.read_table(tmp_path / "r" / METRICS)
     assert {"kl_after_distill", "teacher_return", "seconds", "value_mean", "return_mean",
-            "explained_variance"} <= set(table.column_names)
+            "explained_variance", "adv_std", "return_std"} <= set(table.column_names)
     assert not math.isnan(table["return_mean"][0].as_py())
 
 

@@ -48,9 +48,7 @@ class TrainConfig:
     value_coef: float = 1.0           # [M]
     adv_norm: str = "batch"           # batch: advantages to zero mean, unit std per batch [M]; return: divided
     #                                   by the running std of the return (the value normaliser's), so a batch
-    #                                   whose rewards have vanished is not scaled up; batch-then-return: batch
-    #                                   until the student's recent training success first reaches 0.5, return
-    #                                   from then on; off: as GAE gives them
+    #                                   whose rewards have vanished is not scaled up; off: as GAE gives them
     #                                   (True / False, as config.json held before: batch / off)
     value_clip: bool = True           # [M] the value clipped around the rollout's by ``clip``; off: the plain
     #                                   Huber loss (SB3's default), the critic free to follow a falling return
@@ -121,7 +119,7 @@ class TrainConfig:
 
 
 #: How each batch's advantages are scaled (``--adv-norm``).
-ADV_NORMS = ("batch", "return", "batch-then-return", "off")
+ADV_NORMS = ("batch", "return", "off")
 
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).

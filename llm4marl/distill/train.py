@@ -59,10 +59,6 @@ from llm4marl.pipeline.situation import SituationTracker
 
 __all__ = ["TrainConfig", "Trainer", "TrainingDiverged", "train"]
 log = logging.getLogger(__name__)
-#: --adv-norm batch-then-return: the student's recent training success at which advantages leave per-batch
-#: normalisation (whose amplification learns from rare first rewards) for the return's units (which do not
-#: amplify the small advantages of a policy that already succeeds)
-ADV_SWITCH_SUCCESS = 0.5
 TRAIN_EVAL_SEED = 10_000  # training's periodic greedy evaluation (eval uses 20,000 on: never the same episodes)
 
 
@@ -116,8 +112,6 @@ class Trainer:
         self.hidden = self.actor.initial(config.num_envs * self.n_agents) if self.recurrent else None
         self.value_norm = RunningNorm()
         self.student_return = schedules.RunningReturn()
-        self.student_success = schedules.RunningReturn()  # the same average, of training success
-        self.adv_switched = False  # --adv-norm batch-then-return: the student's success has reached 0.5
         self.plateau = schedules.Plateau(config.teacher_coef)
         self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
         oracle = self.teacher is not None and self.teacher.source == "oracle"
@@ -295,8 +289,6 @@ class Trainer:
         mean_return = float(np.mean([r for r, *_ in episodes])) if episodes else math.nan
         if episodes:
             self.student_return.update(mean_return, len(episodes))
-            self.student_success.update(float(np.mean([s for *_, s in episodes])), len(episodes))
-        self.adv_switched = self.adv_switched or self.student_success.value >= ADV_SWITCH_SUCCESS
         if coef > 0:
             self.plateau.update(stats["kl_to_teacher"])
         seconds = time.perf_counter() - started
@@ -328,13 +320,9 @@ class Trainer:
         mine = adv[own > 0] if jumped else adv
         scales = {"adv_std": float(mine.std()) if len(mine) > 1 else math.nan,  # before any scaling
                   "return_std": (self.value_norm.var + 1e-8) ** 0.5}
-        adv_norm = cfg.adv_norm
-        if adv_norm == "batch-then-return":
-            adv_norm = "return" if self.adv_switched else "batch"
-        scales["adv_return_units"] = float(adv_norm == "return")
-        if adv_norm == "batch" and len(mine) > 1:  # (the teacher may have acted every step of the batch)
+        if cfg.adv_norm == "batch" and len(mine) > 1:  # (the teacher may have acted every step of the batch)
             adv = (adv - mine.mean()) / (mine.std() + 1e-8)
-        elif adv_norm == "return":  # in units of the return's running std: no batch scaled up on its own
+        elif cfg.adv_norm == "return":  # in units of the return's running std: no batch scaled up on its own
             adv = adv / (self.value_norm.var + 1e-8) ** 0.5
         old_val_n, returns_n = self.value_norm.normalise(old_val), self.value_norm.normalise(returns)
         sums: dict[str, float] = {k: 0.0 for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
@@ -447,7 +435,6 @@ class Trainer:
             "distill_optim": self.distill_optim.state_dict(), "value_norm": self.value_norm.state_dict(),
             "student_return": self.student_return.state_dict(), "teacher_return": self.teacher_return,
             "plateau": self.plateau.state_dict(),
-            "student_success": self.student_success.state_dict(), "adv_switched": self.adv_switched,
             "torch_rng": torch.get_rng_state(), "iteration": self.iteration_done, "env_steps": self.env_steps,
             "actor_hidden": self.hidden,
             "config": self.config.to_json(),
@@ -472,9 +459,6 @@ class Trainer:
             self.student_return.load_state_dict(state["student_return"])
             self.teacher_return = state["teacher_return"]
             self.plateau.load_state_dict(state["plateau"])
-        if "student_success" in state:  # (checkpoints before --adv-norm batch-then-return have none)
-            self.student_success.load_state_dict(state["student_success"])
-            self.adv_switched = state["adv_switched"]
         self.value_norm.load_state_dict(state["value_norm"])
         if self.hidden is not None:
             self.hidden = state["actor_hidden"]
@@ -620,8 +604,8 @@ METRIC_COLUMNS = ("iteration", "env_steps", "episodes", "success_rate", "mean_re
                   "advisor_weight", "teacher_coef", "jump_start",
                   "teacher_acted", "teacher_return",
                   "label_hit_rate", "new_labels", "sps", "seconds", "policy_loss", "value_loss", "entropy", "approx_kl",
-                  "clip_fraction", "ppo_steps", "adv_std", "return_std", "adv_return_units", "eval_success_rate",
-                  "eval_mean_return", "eval_episode_length")
+                  "clip_fraction", "ppo_steps", "adv_std", "return_std", "eval_success_rate", "eval_mean_return",
+                  "eval_episode_length")
 
 
 def _write_metrics(path: Path, rows: list[dict[str, float]]) -> None:
