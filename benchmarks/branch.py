@@ -4,7 +4,8 @@ Replays a run's config.json to iteration K (deterministic on one thread: the sam
 run), keeps that state, then continues it N iterations per branch: each branch with its own
 sampling seed and, optionally, changed settings (TrainConfig fields as JSON; ``lr`` is also set in
 both optimisers, whose saved state would otherwise restore the old one). Prints the mean training
-success of each branch's last 5 iterations.
+success of each branch's last 5 iterations, how many of its iterations fell below 0.5 success, and
+its policy entropy over the last 5.
 
     python benchmarks/branch.py runs/x/LockedHallway-2Rooms/mappo-llm-mad-2-rounds-lh-examples-s1 \
         --at 45 --iterations 40 --seeds 1 2 3 4 --change '{}' '{"entropy_coef": 0.01}' '{"clip": 0.1}'
@@ -48,7 +49,7 @@ def main() -> None:
           f"{args.iterations} iterations per branch")
     for change in args.change:
         settings = json.loads(change)
-        finals = []
+        finals, dips, entropy = [], [], []
         for seed in args.seeds:
             branch = Trainer(replace(config, out=work / f"b{len(finals)}", **settings))
             branch.load(snap)
@@ -59,8 +60,12 @@ def main() -> None:
             torch.manual_seed(seed)
             rows = [branch.iteration() for _ in range(args.iterations)]
             finals.append(float(np.nanmean([r["success_rate"] for r in rows[-5:]])))
+            dips.append(sum(r["success_rate"] < 0.5 for r in rows))  # NaN (no episode ended) counts as no dip
+            entropy.append(float(np.mean([r["entropy"] for r in rows[-5:]])))
         print(f"  {change:<28} success, last 5 iterations, per seed: "
               + ", ".join(f"{f:.2f}" for f in finals) + f"   (ends at {branch.env_steps:,} env steps)")
+        print(f"  {'':<28} iterations below 0.5: {', '.join(map(str, dips))};  entropy, last 5: "
+              + ", ".join(f"{e:.2f}" for e in entropy))
 
 
 if __name__ == "__main__":
