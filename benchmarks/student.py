@@ -5,9 +5,10 @@
 
 Each ``--setting NAME "k=v k=v ..."`` is a set of ``TrainConfig`` overrides (values are JSON:
 ``actor=\"map\"`` or ``actor=map``) of MAPPO's settings (the view actor, hidden 64, entropy bonus
-0.01, no distillation pass: the defaults before these measurements chose others), so a setting
-names all it changes; ``--base`` holds overrides shared by all (default: the scripted chooser as
-teacher, lambda constant, so the KL is measured against a perfect teacher).
+0.01, no distillation pass, advantages per batch, the value clipped: the defaults before these
+measurements chose others), so a setting names all it changes; ``--base`` holds overrides shared
+by all (default: the scripted chooser as teacher, lambda constant, so the KL is measured against a
+perfect teacher).
 Runs go to ``--out`` (resumed if there), ``--jobs`` at a time, one torch thread each. Printed per
 setting (median over seeds): the KL to the teacher at the start / a third in / the end, training
 success over the first and last 20 % of the budget, env steps to 50 % and 90 % training success,
@@ -29,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1}
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1,
+         "adv_norm": "batch", "value_clip": True}
 BASE = {**MAPPO, "teacher": "oracle", "anneal_steps": 10**9, "eval_every": 10**6, "eval_episodes": 10}
 
 

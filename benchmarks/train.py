@@ -27,9 +27,10 @@ import pyarrow.parquet as pq
 from llm4marl.distill import metrics as M
 from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 
-#: MAPPO's actor settings, the defaults before the student measurements chose others (docs/results.md,
+#: MAPPO's student (actor and critic), the defaults before the student measurements chose others (docs/results.md,
 #: "The student"); ``speed`` and ``curves`` keep them, so their figures stay comparable with earlier ones.
-MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1}
+MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1,
+         "adv_norm": "batch", "value_clip": True}
 TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
             "uniform": {"teacher": "uniform"}, "oracle": {"teacher": "oracle"}}
 

@@ -373,7 +373,7 @@ def sql(
   llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
 
   llm4marl train --env RedBlueDoors-6x6 --out runs/mlp --actor view --hidden 64 --entropy-coef 0.01 --distill-epochs 0
-  (MAPPO's own student: the defaults before the student measurements)
+  --adv-norm batch --value-clip    (MAPPO's own student: the defaults before the student measurements)
 """)
 @_user_errors
 def train(
@@ -421,12 +421,12 @@ def train(
     seed: Annotated[int | None, typer.Option(
         "--seed", "-s", help="Seed: the same seed and --threads on the same machine, the same run.")] = None,
     adv_norm: Annotated[str | None, typer.Option(
-        help="Advantage scaling: batch (zero mean, unit std per batch; MAPPO's, the default) | return (divided "
-             "by the return's running std) | off (as GAE gives them).")] = None,
+        help="Advantage scaling: off (as GAE gives them, the default) | batch (zero mean, unit std per "
+             "batch; MAPPO's) | return (divided by the return's running std).")] = None,
     no_adv_norm: Annotated[bool, typer.Option("--no-adv-norm", hidden=True, help="= --adv-norm off.")] = False,
     value_clip: Annotated[bool | None, typer.Option(
         "--value-clip/--no-value-clip",
-        help="Clip the critic's value around the rollout's by the PPO clip (default: on, MAPPO's).")] = None,
+        help="Clip the critic's value around the rollout's by the PPO clip (MAPPO's; default: off).")] = None,
     threads: Annotated[int | None, typer.Option(
         help="Torch threads (default: torch's, the cores); recorded in config.json, kept by --resume.")] = None,
     refresh: Annotated[bool | None, typer.Option(

@@ -229,8 +229,8 @@ def test_anneal_lr_falls_linearly_to_zero_and_resumes_exactly(tmp_path: Path):
 def test_no_adv_norm_leaves_the_advantages_as_gae_gives_them(tmp_path: Path):
     # lr 0, one epoch: the ratio is 1, so the policy loss is minus the mean advantage
     kw = {**TINY, "lr": 0.0, "teacher_coef": 0.0}
-    normed = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "n", **kw)).iteration()
-    raw = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", adv_norm=False, **kw)).iteration()
+    normed = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "n", adv_norm="batch", **kw)).iteration()
+    raw = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", **kw)).iteration()  # the default: off
     assert normed["policy_loss"] == pytest.approx(0.0, abs=1e-6)  # zero-mean advantages
     assert abs(raw["policy_loss"]) > 1e-4
     scaled = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "s", adv_norm="return", **kw))
@@ -252,8 +252,8 @@ def test_adv_norm_reads_the_old_on_off_form(tmp_path: Path):
 
 def test_no_value_clip_is_used_and_recorded(tmp_path: Path):
     kw = {**TINY, "epochs": 4, "lr": 3e-3}
-    clipped = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "c", total_steps=2 * 64, **kw))
-    free = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "f", total_steps=2 * 64, value_clip=False, **kw))
+    clipped = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "c", total_steps=2 * 64, value_clip=True, **kw))
+    free = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "f", total_steps=2 * 64, **kw))  # the default
     # the first batch is the same; over its epochs the value moves past the clip, where the losses part
     assert clipped.metrics[0]["value_loss"] != free.metrics[0]["value_loss"]
     assert json.loads((tmp_path / "f" / "config.json").read_text())["value_clip"] is False
@@ -281,23 +281,26 @@ def test_the_defaults_are_the_measured_student(tmp_path: Path):
     cfg = TrainConfig(env="SimpleDoorKey", out=tmp_path / "d", total_steps=300_000)
     assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
     assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 1, 0.0)
+    assert (cfg.adv_norm, cfg.value_clip) == ("off", False)  # the critic settings of 2026-12-19
     assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
     assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
 
 
 def test_a_run_saved_before_the_student_settings_loads_as_what_it_was(tmp_path: Path):
-    """config.json of a run trained before --actor and --distill-epochs existed: view, no distillation
-    pass -- not today's defaults -- for eval, report and --resume alike."""
+    """config.json of a run trained before --actor, --distill-epochs, --adv-norm and --no-value-clip
+    existed: view, no distillation pass, advantages per batch, the value clipped -- not today's
+    defaults -- for eval, report and --resume alike."""
     run = tmp_path / "old"
     kw = {**TINY, "teacher": "oracle", "actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0,
-          "anneal_steps": 1000}
+          "anneal_steps": 1000, "adv_norm": "batch", "value_clip": True}
     train(TrainConfig(env="SimpleDoorKey", out=run, total_steps=64, **kw))
     saved = json.loads((run / "config.json").read_text())
-    for key in ("actor", "distill_epochs", "chunk_length", "distill_minibatches", "schedule"):
+    for key in ("actor", "distill_epochs", "chunk_length", "distill_minibatches", "schedule", "adv_norm",
+                "value_clip"):
         del saved[key]
     (run / "config.json").write_text(json.dumps(saved))
     cfg = TrainConfig.from_json(saved)
-    assert (cfg.actor, cfg.distill_epochs) == ("view", 0)
+    assert (cfg.actor, cfg.distill_epochs, cfg.adv_norm, cfg.value_clip) == ("view", 0, "batch", True)
     resumed = train(TrainConfig(env="-", out=run, total_steps=128), resume=True)
     assert resumed.iterations == 2 and math.isnan(resumed.metrics[-1]["kl_after_distill"])
     assert json.loads((run / "config.json").read_text())["actor"] == "view"

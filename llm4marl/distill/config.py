@@ -39,19 +39,19 @@ class TrainConfig:
     adam_eps: float = 1e-5            # [M]
     gamma: float = 0.99               # [M]
     gae_lambda: float = 0.95          # [M]
-    clip: float = 0.2                 # [M], value clipped too
+    clip: float = 0.2                 # [M] (and the value's, with value_clip)
     target_kl: float = 0.0            # stop a batch's PPO epochs before the gradient step whose minibatch is
     #                                   further than this from the rollout policy (approx. KL; SB3's and
     #                                   CleanRL's --target-kl); 0: off [O]
     entropy_coef: float = 0.0         # [S] (MAPPO: 0.01; the bonus pulls away from a teacher, and buys
     #                                   plain MAPPO nothing measurable with the recurrent actor)
     value_coef: float = 1.0           # [M]
-    adv_norm: str = "batch"           # batch: advantages to zero mean, unit std per batch [M]; return: divided
-    #                                   by the running std of the return (the value normaliser's), so a batch
-    #                                   whose rewards have vanished is not scaled up; off: as GAE gives them
-    #                                   (True / False, as config.json held before: batch / off)
-    value_clip: bool = True           # [M] the value clipped around the rollout's by ``clip``; off: the plain
-    #                                   Huber loss (SB3's default), the critic free to follow a falling return
+    adv_norm: str = "off"             # off: advantages as GAE gives them [S]; batch: to zero mean, unit std per
+    #                                   batch ([M], the default until 2026-12-19); return: divided by the running
+    #                                   std of the return (the value normaliser's), so a batch whose rewards have
+    #                                   vanished is not scaled up (True / False, as config.json held: batch / off)
+    value_clip: bool = False          # the plain Huber loss (SB3's default), the critic free to follow a falling
+    #                                   return [S]; on: the value clipped around the rollout's by ``clip`` [M]
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
     hidden: int = 128                 # [S] (MAPPO: 64)
@@ -123,7 +123,7 @@ ADV_NORMS = ("batch", "return", "off")
 
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).
-_ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0}
+_ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True}
 
 
 def check(config: TrainConfig) -> None:
