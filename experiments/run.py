@@ -260,6 +260,8 @@ def main() -> None:
     parser.add_argument("--envs", nargs="+", default=None, help="only these of the file's envs (a partial table)")
     parser.add_argument("--methods", nargs="+", default=None,
                         help="only the [[method]]s with these labels (a partial table; give it its own --results)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=None,
+                        help="only these of the file's seeds (a partial table; give it its own --results)")
     args = parser.parse_args()
     exp = tomllib.loads(args.experiment.read_text())
     if args.envs:
@@ -273,6 +275,12 @@ def main() -> None:
         if unknown:
             parser.error(f"{', '.join(sorted(unknown))} not in {args.experiment}: it has {', '.join(labels)}")
         exp["method"] = [m for m in exp["method"] if m["label"] in args.methods]
+    if args.seeds:
+        unknown = set(args.seeds) - set(exp["seeds"])
+        if unknown:
+            parser.error(f"seed(s) {', '.join(map(str, sorted(unknown)))} not in {args.experiment}: it has "
+                         f"{', '.join(map(str, exp['seeds']))}")
+        exp["seeds"] = args.seeds
     name = exp["name"]
     runs = args.runs or ROOT / "runs" / exp.get("runs", name)  # experiments may share runs (quality, marl)
     results = args.results or ROOT / "docs" / "results" / name

@@ -92,4 +92,9 @@ oracle = true
     third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert third.returncode != 0 and "Traceback" not in third.stderr
     assert third.stderr.count("was trained with other settings") == 4 and "epochs: 1 there, 2 here" in third.stderr
+    one = subprocess.run([*cmd, "--seeds", "1"], capture_output=True, text=True, timeout=600)  # a partial table
+    assert one.returncode != 0 and one.stderr.count("was trained with other settings") == 2
+    assert one.stderr.count("-s1 was trained") == 2
+    bad = subprocess.run([*cmd, "--seeds", "7"], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "seed(s) 7 not in" in bad.stderr
     assert {p: p.stat().st_mtime_ns for p in trained.rglob("*") if p.is_file()} == before
