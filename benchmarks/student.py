@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1,
-         "adv_norm": "batch", "value_clip": True}
+         "adv_norm": "batch", "value_clip": True,
+         "fused_input": False}  # as docs/results/student ran (before 2026-12-20); "fused_input=true" for today's
 BASE = {**MAPPO, "teacher": "oracle", "anneal_steps": 10**9, "eval_every": 10**6, "eval_episodes": 10}
 
 

@@ -30,7 +30,7 @@ from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 #: MAPPO's student (actor and critic), the defaults before the student measurements chose others (docs/results.md,
 #: "The student"); ``speed`` and ``curves`` keep them, so their figures stay comparable with earlier ones.
 MAPPO = {"actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0, "minibatches": 1,
-         "adv_norm": "batch", "value_clip": True}
+         "adv_norm": "batch", "value_clip": True, "fused_input": False}
 TEACHERS = {"none": {"teacher": None, "teacher_coef": 0.0}, "labels": {"teacher": "labels"},
             "uniform": {"teacher": "uniform"}, "oracle": {"teacher": "oracle"}}
 
@@ -68,6 +68,8 @@ STUDENTS = {
     "map 5x1": {**MAPPO, "actor": "map"},
     "default": {},
     "default, lambda 0": {"teacher_coef": 0.0},
+    "default unfused": {"fused_input": False},  # the defaults before 2026-12-20 (the input layer in two steps)
+    "default unfused, lambda 0": {"fused_input": False, "teacher_coef": 0.0},
     "default 5x4": {"minibatches": 4},  # four minibatches (docs/results.md, "The student")
     "default 5x4, lambda 0": {"minibatches": 4, "teacher_coef": 0.0},
 }
@@ -92,9 +94,14 @@ def students(args: argparse.Namespace) -> None:
     med = {name: float(np.median(values[1:])) for name, values in rates.items()}
     for name, r in med.items():
         print(f"  {name:<18} {r:>7,.0f} env-steps/s   {r / base:.2f}x view 5x1")
-    if "default" in med and "default, lambda 0" in med:  # lambda > 0 for the first tenth of a default run
-        run = 1.0 / (0.1 / med["default"] + 0.9 / med["default, lambda 0"])
-        print(f"  a default run, lambda > 0 for its first 10 %: {run:,.0f} env-steps/s on average")
+    for name in ("default", "default unfused"):
+        if name in med and f"{name}, lambda 0" in med:  # lambda > 0 for the first tenth of a default run
+            run = 1.0 / (0.1 / med[name] + 0.9 / med[f"{name}, lambda 0"])
+            print(f"  a {name} run, lambda > 0 for its first 10 %: {run:,.0f} env-steps/s on average")
+    if "default" in med and "default unfused" in med:
+        print(f"  fused input layer: {med['default'] / med['default unfused']:.2f}x unfused while lambda > 0"
+              + (f", {med['default, lambda 0'] / med['default unfused, lambda 0']:.2f}x after"
+                 if "default, lambda 0" in med and "default unfused, lambda 0" in med else ""))
 
 
 def steps_to(rows: list[dict], level: float) -> float:

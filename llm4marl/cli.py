@@ -429,6 +429,10 @@ def train(
         help="Clip the critic's value around the rollout's by the PPO clip (MAPPO's; default: off).")] = None,
     threads: Annotated[int | None, typer.Option(
         help="Torch threads (default: torch's, the cores); recorded in config.json, kept by --resume.")] = None,
+    fused_input: Annotated[bool | None, typer.Option(
+        "--fused-input/--no-fused-input",
+        help="Each network's input LayerNorm and first layer as one product (default: on, faster); off "
+             "reproduces runs made before 2026-12-20 to the digit.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
     aggregate: Annotated[str | None, typer.Option(
@@ -459,7 +463,7 @@ def train(
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,
-             "threads": threads, "value_clip": value_clip, "adv_norm": adv_norm,
+             "threads": threads, "fused_input": fused_input, "value_clip": value_clip, "adv_norm": adv_norm,
              "schedule": schedule,
              "distill_epochs": distill_epochs,
              "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}

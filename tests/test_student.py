@@ -15,7 +15,7 @@ from llm4marl.distill import schedules
 from llm4marl.distill.actors import REVISITS, MapInput, RevisitsInput, ViewInput, build_actor, observe
 from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.evaluate import evaluate_run
-from llm4marl.distill.networks import CELL
+from llm4marl.distill.networks import CELL, Critic, CriticInput, fuse
 from llm4marl.distill.train import METRICS, Trainer, train
 from llm4marl.envs import make
 from llm4marl.errors import UserError
@@ -269,6 +269,38 @@ def test_build_actor_shapes():
         assert out.shape == (5, 7)
 
 
+def test_the_fused_input_layer_computes_the_same_function_and_gradients():
+    """--fused-input: LayerNorm + first Linear as one product, for every actor and the critic, on
+    one-hot inputs and on any floats; the same parameters (names included) either way."""
+    env = make("LockedHallway-2Rooms")
+    env.reset(seed=0)
+    torch.manual_seed(0)
+    nets = {kind: build_actor(kind, env, 32, aux=True) for kind in ("view", "gru", "gru-visits", "map")}
+    critic = Critic(CriticInput(env).dim, 32)
+    for name, net, dim in [*((k, n, i.dim) for k, (i, n) in nets.items()), ("critic", critic, CriticInput(env).dim)]:
+        keys = list(net.state_dict())
+        for x in ((torch.rand(6, dim) < 0.15).float(), torch.randn(6, dim)):
+            out = {}
+            for on in (False, True):
+                fuse(net, on)
+                net.zero_grad()
+                if name.startswith("gru"):
+                    y = net.sequence_with_aux(x.reshape(2, 3, dim), net.initial(3), torch.zeros(2, 3))
+                    y = torch.cat([y[0].reshape(6, -1), y[1].reshape(6, -1)], 1)
+                elif name == "critic":
+                    y = net(x)[:, None]
+                else:
+                    y = torch.cat(net.with_aux(x), 1)
+                y.pow(2).sum().backward()
+                out[on] = (y.detach(), [p.grad.clone() for p in net.parameters()])
+            assert torch.allclose(out[True][0], out[False][0], rtol=1e-4, atol=1e-5), name
+            for g_on, g_off in zip(out[True][1], out[False][1], strict=True):
+                assert torch.allclose(g_on, g_off, rtol=1e-3, atol=1e-4), name
+        assert list(net.state_dict()) == keys
+    fuse(critic, True)
+    assert critic.net.fused and critic.net[:-1].fused and not critic.net[2:].fused
+
+
 def test_metrics_hold_the_new_columns(tmp_path: Path):
     train(TrainConfig(env="SimpleDoorKey", out=tmp_path / "r", total_steps=64, teacher="oracle", **TINY))
     table = pq.read_table(tmp_path / "r" / METRICS)
@@ -282,6 +314,7 @@ def test_the_defaults_are_the_measured_student(tmp_path: Path):
     assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
     assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 1, 0.0)
     assert (cfg.adv_norm, cfg.value_clip) == ("off", False)  # the critic settings of 2026-12-19
+    assert cfg.fused_input  # 2026-12-20
     assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
     assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
 
@@ -292,15 +325,17 @@ def test_a_run_saved_before_the_student_settings_loads_as_what_it_was(tmp_path: 
     defaults -- for eval, report and --resume alike."""
     run = tmp_path / "old"
     kw = {**TINY, "teacher": "oracle", "actor": "view", "hidden": 64, "entropy_coef": 0.01, "distill_epochs": 0,
-          "anneal_steps": 1000, "adv_norm": "batch", "value_clip": True}
+          "anneal_steps": 1000, "adv_norm": "batch", "value_clip": True,
+          "fused_input": False}
     train(TrainConfig(env="SimpleDoorKey", out=run, total_steps=64, **kw))
     saved = json.loads((run / "config.json").read_text())
     for key in ("actor", "distill_epochs", "chunk_length", "distill_minibatches", "schedule", "adv_norm",
-                "value_clip"):
+                "value_clip", "fused_input"):
         del saved[key]
     (run / "config.json").write_text(json.dumps(saved))
     cfg = TrainConfig.from_json(saved)
     assert (cfg.actor, cfg.distill_epochs, cfg.adv_norm, cfg.value_clip) == ("view", 0, "batch", True)
+    assert not cfg.fused_input
     resumed = train(TrainConfig(env="-", out=run, total_steps=128), resume=True)
     assert resumed.iterations == 2 and math.isnan(resumed.metrics[-1]["kl_after_distill"])
     assert json.loads((run / "config.json").read_text())["actor"] == "view"

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from llm4marl.distill.networks import CELL, N_ACTIONS, N_COLOURS, N_TYPES, _layer, encode_cells, mlp
+from llm4marl.distill.networks import CELL, N_ACTIONS, N_COLOURS, N_TYPES, NormFirst, _layer, encode_cells, mlp
 from llm4marl.envs.adapter import GridParallelEnv
 from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
@@ -194,8 +194,8 @@ class GRUActor(nn.Module):
     def __init__(self, n_in: int, hidden: int = 64) -> None:
         super().__init__()
         self.hidden_size = hidden
-        self.base = nn.Sequential(nn.LayerNorm(n_in), _layer(n_in, hidden), nn.ReLU(), nn.LayerNorm(hidden),
-                                  _layer(hidden, hidden), nn.ReLU())
+        self.base = NormFirst(nn.LayerNorm(n_in), _layer(n_in, hidden), nn.ReLU(), nn.LayerNorm(hidden),
+                              _layer(hidden, hidden), nn.ReLU())
         self.cell = nn.GRUCell(hidden, hidden)
         for name, param in self.cell.named_parameters():
             if "weight" in name:

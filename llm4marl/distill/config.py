@@ -68,6 +68,9 @@ class TrainConfig:
     seed: int = 0
     threads: int | None = None        # torch threads; None: torch's default (the cores). Float sums, so every
     #                                   figure, depend on it: recorded resolved, a resumed run keeps it [O]
+    fused_input: bool = True          # each network's LayerNorm + first Linear as one product (networks.NormFirst):
+    #                                   the same function, other float rounding; off reproduces runs made before
+    #                                   2026-12-20 to the digit (config.json's of then load with it off) [P]
     eval_every: int = 10              # iterations between greedy evaluations [O]
     eval_episodes: int = 20           # fixed seeds [O]
     teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
@@ -123,7 +126,8 @@ ADV_NORMS = ("batch", "return", "off")
 
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).
-_ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True}
+_ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True,
+                                "fused_input": False}
 
 
 def check(config: TrainConfig) -> None:

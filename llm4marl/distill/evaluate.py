@@ -22,6 +22,7 @@ import torch
 from llm4marl.datasets.files import atomic_write_bytes
 from llm4marl.distill.actors import ActorInput, build_actor
 from llm4marl.distill.metrics import wilson_interval
+from llm4marl.distill.networks import fuse
 from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import EVAL_FILE, checkpoint_path, load_checkpoint, read_config
 from llm4marl.envs import make, resolve
@@ -66,6 +67,7 @@ def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], A
     inp, actor = build_actor(config.get("actor", "view"), make(config["env"], **config.get("env_kwargs", {})),
                              config["hidden"], aux=config.get("advisor", 0.0) > 0)
     actor.load_state_dict(state["actor"])
+    fuse(actor, config.get("fused_input", False))  # as it trained (runs of before 2026-12-20: off)
     actor.eval()
     return config, inp, actor
 

@@ -66,8 +66,48 @@ def _layer(n_in: int, n_out: int, gain: float = float(np.sqrt(2))) -> nn.Linear:
     return layer
 
 
-def mlp(n_in: int, hidden: int, n_out: int, head_gain: float) -> nn.Sequential:
-    return nn.Sequential(
+class NormFirst(nn.Sequential):
+    """A Sequential that opens with ``LayerNorm(n)`` then ``Linear(n, h)``, the pair that reads a
+    network's ~1,000-wide input. With ``fused`` on (:func:`fuse`), the pair runs as one product,
+
+        LN(x) W^T + b = inv (x (gamma * W)^T - mu W gamma) + W beta + b,
+
+    mu and 1/inv the row's mean and standard deviation: the same function to float rounding (so not
+    the same bits), without making LN(x) or its gradient; the input needs no gradient, so backward is
+    one product, not two. Same parameters, same state_dict keys, either way."""
+
+    fused = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.fused:
+            return super().forward(x)
+        norm, linear = self[0], self[1]
+        mu = x.mean(-1, keepdim=True)  # (torch.var_mean is 40x slower than these on CPU)
+        inv = torch.rsqrt((x * x).mean(-1, keepdim=True) - mu * mu + norm.eps)
+        y = inv * (x @ (norm.weight[:, None] * linear.weight.T) - mu * (linear.weight @ norm.weight))
+        y = y + (linear.weight @ norm.bias + linear.bias)
+        for layer in list(self)[2:]:
+            y = layer(y)
+        return y
+
+    def __getitem__(self, idx: int | slice) -> nn.Module:
+        part = super().__getitem__(idx)
+        if isinstance(part, NormFirst):  # a slice that still opens with the pair runs as this does
+            part.fused = self.fused and isinstance(idx, slice) and (idx.start or 0) == 0 and len(part) >= 2
+        return part
+
+
+def fuse(net: nn.Module, on: bool = True) -> nn.Module:
+    """Turn the fused input layer (:class:`NormFirst`) of every part of ``net`` on or off (config
+    ``fused_input``); returns ``net``."""
+    for m in net.modules():
+        if isinstance(m, NormFirst):
+            m.fused = on
+    return net
+
+
+def mlp(n_in: int, hidden: int, n_out: int, head_gain: float) -> NormFirst:
+    return NormFirst(
         nn.LayerNorm(n_in), _layer(n_in, hidden), nn.ReLU(), nn.LayerNorm(hidden),
         _layer(hidden, hidden), nn.ReLU(), nn.LayerNorm(hidden), _layer(hidden, n_out, head_gain))
 
