@@ -242,6 +242,10 @@ def settings_differ(cfg: Any) -> str | None:
     if not saved_path.is_file():
         return None
     raw = json.loads(saved_path.read_text())  # one from before threads were recorded ran here with 1: not compared
+    if cfg.actor == "auto":  # config.json holds what it resolved to
+        from llm4marl.distill.actors import default_actor
+
+        cfg = replace(cfg, actor=default_actor(cfg.n_agents))
     saved, wanted = TrainConfig.from_json(raw).to_json(), cfg.to_json()
     ignored = {"out", "total_steps", "env_kwargs"} | ({"threads"} if "threads" not in raw else set())
     differ = sorted(k for k in wanted if k not in ignored and saved[k] != wanted[k])

@@ -394,8 +394,9 @@ def train(
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
     num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
     actor: Annotated[str | None, typer.Option(
-        help="The actor: gru (local view, MLP, GRU; default) | gru-visits (gru, plus how often the agent stood "
-             "here before: breaks greedy loops) | view (local view, MLP) | map (its remembered map, CNN).")] = None,
+        help="The actor: auto (default: gru-visits with one agent, gru with more) | gru (local view, MLP, GRU) | "
+             "gru-visits (gru, plus how often the agent stood here before: breaks greedy loops) | view (local "
+             "view, MLP) | map (its remembered map, CNN).")] = None,
     hidden: Annotated[int | None, typer.Option(help="Hidden units of actor and critic (default 128).")] = None,
     epochs: Annotated[int | None, typer.Option(help="PPO epochs per batch (default 5).")] = None,
     minibatches: Annotated[int | None, typer.Option(

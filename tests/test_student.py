@@ -311,12 +311,23 @@ def test_metrics_hold_the_new_columns(tmp_path: Path):
 
 def test_the_defaults_are_the_measured_student(tmp_path: Path):
     cfg = TrainConfig(env="SimpleDoorKey", out=tmp_path / "d", total_steps=300_000)
-    assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("gru", 128, 0.0, 10)
+    assert (cfg.actor, cfg.hidden, cfg.entropy_coef, cfg.distill_epochs) == ("auto", 128, 0.0, 10)
     assert (cfg.epochs, cfg.minibatches, cfg.advisor) == (5, 1, 0.0)
     assert (cfg.adv_norm, cfg.value_clip) == ("off", False)  # the critic settings of 2026-12-19
     assert cfg.fused_input  # 2026-12-20
     assert cfg.anneal_steps == 30_000 and cfg.to_json()["anneal_steps"] == 30_000  # a tenth, recorded resolved
     assert TrainConfig(env="SimpleDoorKey", out=tmp_path, total_steps=300_000, anneal_steps=5).anneal_steps == 5
+
+
+def test_the_default_actor_is_gru_visits_alone_and_gru_with_others_recorded_resolved(tmp_path: Path):
+    for env, want in (("SimpleDoorKey", "gru-visits"), ("RedBlueDoors-6x6", "gru")):
+        run = tmp_path / env
+        train(TrainConfig(env=env, out=run, total_steps=64, teacher="oracle", **TINY))
+        assert json.loads((run / "config.json").read_text())["actor"] == want
+        greedy, _ = evaluate_run(run, episodes=1, seed=1, save=False)  # built as it trained
+        assert greedy.episodes == 1
+    with pytest.raises(UserError, match="auto, view"):
+        check(TrainConfig(env="SimpleDoorKey", out=tmp_path / "x", actor="lstm"))
 
 
 def test_a_run_saved_before_the_student_settings_loads_as_what_it_was(tmp_path: Path):
@@ -404,7 +415,7 @@ def test_advisor_trains_its_auxiliary_head_and_resumes_exactly(tmp_path: Path):
 
 
 def test_jump_start_lets_the_teacher_act_and_keeps_its_steps_out_of_ppo_and_the_success(tmp_path: Path):
-    kw = {**TINY, "teacher": "oracle", "anneal_steps": 10**6}
+    kw = {**TINY, "teacher": "oracle", "anneal_steps": 10**6, "actor": "gru"}
     student = Trainer(TrainConfig(env="SimpleDoorKey", out=tmp_path / "a", **kw))
     for _ in range(4):
         student.iteration()

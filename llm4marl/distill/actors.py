@@ -266,6 +266,14 @@ class MapActor(nn.Module):
         return torch.cat([self.conv(grid), x[:, self.split:]], dim=1)
 
 
+def default_actor(n_agents: int) -> str:
+    """What ``--actor auto`` (the default) picks: ``gru-visits`` for one agent, where the ``gru``
+    actor's greedy policy loops (LavaDoorKey: 0.87 greedy against 0.99 sampled; with the visits 0.94,
+    the same AULC: docs/results.md, 2026-12-20), ``gru`` for more, where ``gru-visits`` recovered
+    from a late collapse less often (LockedHallway-2Rooms: 2 seeds of 12 ended collapsed, 0 with ``gru``)."""
+    return "gru-visits" if n_agents == 1 else "gru"
+
+
 def actor_input(kind: str, env: GridParallelEnv) -> ActorInput:
     if kind == "view":
         return ViewInput(env)

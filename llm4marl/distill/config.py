@@ -55,8 +55,9 @@ class TrainConfig:
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
     hidden: int = 128                 # [S] (MAPPO: 64)
-    actor: str = "gru"                # gru (local view, MLP, GRU) | gru-visits (+ earlier visits of here) | view
-    #                                   (MLP alone) | map (remembered map, CNN) [S]
+    actor: str = "auto"               # gru (local view, MLP, GRU) | gru-visits (+ earlier visits of here) | view
+    #                                   (MLP alone) | map (remembered map, CNN) | auto: gru-visits with one agent,
+    #                                   gru with more (actors.default_actor); recorded resolved [S]
     chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
     distill_epochs: int = 10          # extra actor-only passes over the batch's labelled steps, loss lambda*KL [S]
     distill_minibatches: int = 4      # minibatches of each of those passes [O]
@@ -95,10 +96,14 @@ class TrainConfig:
         """``label`` or, by default, e.g. "MAPPO", "MAPPO+labels", "PPO+uniform" (PPO: one agent)."""
         if self.label:
             return self.label
-        agents = self.env_kwargs.get("agents", resolve(self.env).defaults.get("agents", 1))
-        algo = "PPO" if agents == 1 else "MAPPO"
+        algo = "PPO" if self.n_agents == 1 else "MAPPO"
         kind = self.teacher_kind
         return algo if kind is None or self.teacher_coef == 0 else f"{algo}+{kind}"
+
+    @property
+    def n_agents(self) -> int:
+        """The env's agents: ``env_kwargs``' ``agents``, else the registry's default."""
+        return self.env_kwargs.get("agents", resolve(self.env).defaults.get("agents", 1))
 
     @property
     def teacher_kind(self) -> str | None:
@@ -142,8 +147,8 @@ def check(config: TrainConfig) -> None:
         raise UserError("--target-kl must be >= 0; 0 turns it off.")
     if config.distill_epochs < 0:
         raise UserError("--distill-epochs must be >= 0.")
-    if config.actor not in ACTORS:
-        raise UserError(f"unknown --actor {config.actor!r}; choose {', '.join(ACTORS)}.")
+    if config.actor not in (*ACTORS, "auto"):
+        raise UserError(f"unknown --actor {config.actor!r}; choose auto, {', '.join(ACTORS)}.")
     if config.adv_norm not in ADV_NORMS:
         raise UserError(f"unknown --adv-norm {config.adv_norm!r}; choose {', '.join(ADV_NORMS)}.")
     if config.schedule not in SCHEDULES:

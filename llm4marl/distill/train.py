@@ -38,7 +38,7 @@ import torch
 from llm4marl.datasets.files import atomic_write_bytes, atomic_write_parquet
 from llm4marl.datasets.store import Dataset
 from llm4marl.distill import schedules
-from llm4marl.distill.actors import build_actor, observe
+from llm4marl.distill.actors import build_actor, default_actor, observe
 from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.losses import (
     RunningNorm,
@@ -98,6 +98,8 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
         self.n_agents = len(self.envs[0].possible_agents)
+        if config.actor == "auto":  # resolved here, where the env (and the dataset's agent count) is known
+            config = self.config = replace(config, actor=default_actor(self.n_agents))
         self.actor_input, self.actor = build_actor(config.actor, self.envs[0], config.hidden, aux=config.advisor > 0)
         self.critic_input = CriticInput(self.envs[0])
         self.critic = Critic(self.critic_input.dim, config.hidden)
