@@ -1,7 +1,8 @@
 """Per-run figures of training run folders, one line each: steps to 90 % training success, the
 iterations after ``--after`` env steps whose training success is below 0.5 ("dips": a run that
-collapses and perhaps recovers), the final training success, and the greedy / sampled eval success
-(when ``llm4marl eval RUN`` has written RUN/eval.json).
+collapses and perhaps recovers), the final training success (episode-weighted, last 10 iterations) and
+the training success at the end (the last 3 iterations counted once each: ``llm4marl report``'s column),
+and the greedy / sampled eval success (when ``llm4marl eval RUN`` has written RUN/eval.json).
 
     python benchmarks/run_summary.py runs/lh2-*/ [--after 100000]
 """
@@ -17,6 +18,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from llm4marl.distill.metrics import smooth, steps_to
+from llm4marl.distill.report import end_success
 from llm4marl.distill.runs import EVAL_FILE, METRICS
 
 
@@ -27,6 +29,7 @@ def summary(run: Path, after: float) -> dict[str, float]:
     e = np.asarray(t["episodes"], dtype=np.float64)
     out = {"env_steps": float(x[-1]), "steps_to_90": steps_to(x, s, 0.9, episodes=e),
            "dips": float(np.sum((x > after) & (s < 0.5))), "final": float(smooth(s, 10, e, 20)[-1]),
+           "end": end_success(s.tolist(), e.tolist()),
            "greedy": math.nan, "sampled": math.nan}
     if (run / EVAL_FILE).exists():
         for r in json.loads((run / EVAL_FILE).read_text())["results"]:
@@ -45,7 +48,8 @@ def main() -> None:
             continue
         f = summary(run, args.after)
         print(f"{run.name:<{width}}  steps {f['env_steps']:>9,.0f}  90% at {f['steps_to_90']:>9,.0f}  "
-              f"dips {f['dips']:>3.0f}  final {f['final']:.2f}  greedy {f['greedy']:.2f}  sampled {f['sampled']:.2f}")
+              f"dips {f['dips']:>3.0f}  final {f['final']:.2f}  end {f['end']:.2f}  "
+              f"greedy {f['greedy']:.2f}  sampled {f['sampled']:.2f}")
 
 
 if __name__ == "__main__":

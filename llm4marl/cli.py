@@ -613,7 +613,8 @@ def report(
 
     result = make_report(runs, out, title)
     shown = (("seeds", "seeds"), ("norm. AULC", "normalised_aulc"), ("steps to 90 %", "steps_to_90"),
-             ("final train success", "final_success"), ("eval success", "eval_success_greedy"),
+             ("final train success", "final_success"),
+             ("at the end", "end_success"), ("eval success", "eval_success_greedy"),
              ("eval return", "eval_return_greedy"))  # the rest is in report.md
     for env in dict.fromkeys(g["env"] for g in result.groups):
         table = Table(title=env, box=None, header_style="bold")

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from llm4marl.cli import app
 from llm4marl.distill.evaluate import EVAL_FILE, evaluate_oracle, evaluate_run, evaluate_teacher
-from llm4marl.distill.report import load_run, max_return, report
+from llm4marl.distill.report import Run, cell, group_figures, load_run, markdown, max_return, report, run_figures
 from llm4marl.distill.train import TrainConfig, train
 from llm4marl.errors import UserError
 
@@ -88,6 +88,26 @@ def test_report_reads_eval_only_directories(tmp_path: Path):
     assert rep.groups[0]["eval_success_greedy"] == 1.0 and rep.pngs == []
     with pytest.raises(UserError, match="neither a training run"):
         report([tmp_path], tmp_path / "rep2")
+
+
+def test_a_collapse_in_the_last_iterations_shows_at_the_end(tmp_path: Path):
+    # RedBlueDoors' chooser-taught seed 1 of 2026-12-20 as it ended: ~170 episodes an iteration at ~1.0,
+    # then 2, 3, 0, 1 episodes. By episodes the last 10 iterations read 0.99; counted once each, the
+    # last 3 read 0.
+    episodes = [170, 169, 171, 172, 162, 165, 170, 2, 3, 0, 1]
+    success = [1.0, 1.0, 1.0, 0.988, 1.0, 0.994, 0.953, 1.0, 0.0, math.nan, 0.0]
+    rows = [{"env_steps": 2048.0 * (i + 1), "mean_return": s if n else math.nan, "success_rate": s,
+             "episodes": float(n), "sps": 1000.0, "teacher_coef": 0.0, "label_hit_rate": math.nan}
+            for i, (s, n) in enumerate(zip(success, episodes, strict=True))]
+    collapsed = Run(tmp_path / "a", "RedBlueDoors-6x6-v1", "MAPPO+oracle", {}, rows)
+    healthy = Run(tmp_path / "b", "RedBlueDoors-6x6-v1", "MAPPO+oracle", {},
+                  [dict(r, success_rate=1.0, episodes=170.0) for r in rows])
+    f = run_figures(collapsed)
+    assert f["final_success"] > 0.98 and f["end_success"] == 0.0
+    assert run_figures(healthy)["end_success"] == 1.0
+    g = group_figures([collapsed, healthy])
+    assert g["end_success"] == 0.5 and cell(g, "end_success") == "0.50 [0.00, 1.00]"
+    assert "training success at the end" in markdown([g])
 
 
 def test_max_return():

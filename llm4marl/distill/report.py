@@ -9,9 +9,11 @@ level: the median, a seed that never got there counting as never).
 Columns (per group): seeds; AULC of the training return curve and its normalised value (the
 paper's metric, :mod:`llm4marl.distill.metrics`); cumulative training reward; env steps to 50/80/90 %
 training success (over the episodes of the last 5 iterations, at least 20 episodes); final
-training success (over the episodes of the last 10 iterations); eval
-success rate (greedy, with the seeds' spread) and eval mean return; the share of teacher-taught
-agent-steps whose situation had a label (while lambda > 0).
+training success (over the episodes of the last 10 iterations) and training success at the end
+(the mean of the last 3 iterations' own rates, an iteration in which no episode ended counting as 0:
+a collapse in the last iterations, when the policy stops finishing episodes, shows here where the
+episode-weighted final figure hides it); eval success rate (greedy, with the seeds' spread) and eval
+mean return; the share of teacher-taught agent-steps whose situation had a label (while lambda > 0).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from llm4marl.errors import UserError
 
 LEVELS = (0.5, 0.8, 0.9)
 FINAL_ITERATIONS = 10
+END_ITERATIONS = 3  # "training success at the end": each of the last iterations counts once
 MIN_EPISODES = 20  # a training success rate (steps to a level, the curves) is over at least this many episodes
 
 
@@ -91,6 +94,7 @@ def run_figures(run: Run) -> dict[str, float]:
         tail = [(s, n) for s, n in last if n > 0 and not math.isnan(s)]
         out["final_success"] = (float(sum(s * n for s, n in tail) / sum(n for _, n in tail)) if tail
                                 else math.nan)  # over the episodes the last iterations finished
+        out["end_success"] = end_success(success, finished)
         out["env_steps"] = float(x[-1])
         cfg = run.config or {}
         per_iteration = cfg.get("num_envs", 16) * cfg.get("rollout_steps", 128)
@@ -107,9 +111,24 @@ def run_figures(run: Run) -> dict[str, float]:
     return out
 
 
+def end_success(success: Sequence[float], episodes: Sequence[float], iterations: int = END_ITERATIONS) -> float:
+    """The mean over the last ``iterations`` iterations of each one's training success rate, an iteration
+    that finished no episode counting as 0 (none succeeded in it).
+
+    The episode-weighted final success weighs an iteration by the episodes it finished, so when a
+    policy collapses in the last iterations and stops finishing episodes (170 an iteration before,
+    0-3 after) the good iterations before it outweigh the collapse; counted once each they do not."""
+    tail = [s if n > 0 and not math.isnan(s) else 0.0
+            for s, n in zip(success[-iterations:], episodes[-iterations:], strict=True)]
+    return float(np.mean(tail)) if tail else math.nan
+
+
 def _mean(values: Sequence[float]) -> float:
     live = [v for v in values if not math.isnan(v)]
     return float(np.mean(live)) if live else math.nan
+
+
+SPREAD = ("end_success", "eval_success_greedy", "eval_success_sampled")  # shown with the seeds' range
 
 
 def group_figures(runs: Sequence[Run]) -> dict[str, Any]:
@@ -125,7 +144,7 @@ def group_figures(runs: Sequence[Run]) -> dict[str, Any]:
         else:
             out[k] = _mean(values)
             live = [v for v in values if not math.isnan(v)]
-            if k.startswith("eval_success") and len(live) > 1:
+            if k in SPREAD and len(live) > 1:
                 out[k + "_min"], out[k + "_max"] = min(live), max(live)
         out[k + "_per_seed"] = values
     return out
@@ -143,6 +162,7 @@ COLUMNS = (  # (header, key)
     ("seeds", "seeds"), ("AULC (training)", "aulc"), ("normalised AULC", "normalised_aulc"),
     ("cumulative training reward", "cumulative_reward"), ("steps to 50 %", "steps_to_50"),
     ("steps to 80 %", "steps_to_80"), ("steps to 90 %", "steps_to_90"), ("final training success", "final_success"),
+    ("training success at the end", "end_success"),
     ("eval success (greedy)", "eval_success_greedy"), ("eval return (greedy)", "eval_return_greedy"),
     ("eval success (sampled)", "eval_success_sampled"), ("label hit rate", "label_hit_rate"),
 )
@@ -153,7 +173,7 @@ def cell(group: dict[str, Any], key: str) -> str:
     if key.startswith("steps_to_"):
         reached = group.get(key + "_reached", 0)
         return "–" if key not in group else f"{_fmt(v)} ({reached}/{group['seeds']})"
-    if key.startswith("eval_success") and key + "_min" in group:
+    if key in SPREAD and key + "_min" in group:
         return f"{_fmt(v, 2)} [{_fmt(group[key + '_min'], 2)}, {_fmt(group[key + '_max'], 2)}]"
     return _fmt(v)
 
@@ -169,7 +189,9 @@ def markdown(groups: Sequence[dict[str, Any]], extra_columns: Sequence[tuple[str
         lines.append("")
     lines += ["Steps to a level: median over seeds of the first env step where training success (over the episodes "
               "finished in the last 5 iterations, at least 20) reaches it; (k/n): seeds that got there. "
-              "Eval success: mean over seeds [lowest, highest seed]. "
+              "Final training success: over the episodes of the last 10 iterations; at the end: the mean of the "
+              "last 3 iterations' rates, an iteration that finished no episode counting as 0. "
+              "Training success at the end and eval success: mean over seeds [lowest, highest seed]. "
               "Normalised AULC: training return curve, area / (max return × steps).", ""]
     return "\n".join(lines)
 
