@@ -70,6 +70,8 @@ STUDENTS = {
     "default, lambda 0": {"teacher_coef": 0.0},
     "default unfused": {"fused_input": False},  # the defaults before 2026-12-20 (the input layer in two steps)
     "default unfused, lambda 0": {"fused_input": False, "teacher_coef": 0.0},
+    "default gru-visits": {"actor": "gru-visits"},  # --actor auto's pick with one agent (SimpleDoorKey, LavaDoorKey)
+    "default gru-visits, lambda 0": {"actor": "gru-visits", "teacher_coef": 0.0},
     "default 5x4": {"minibatches": 4},  # four minibatches (docs/results.md, "The student")
     "default 5x4, lambda 0": {"minibatches": 4, "teacher_coef": 0.0},
 }
@@ -92,9 +94,11 @@ def students(args: argparse.Namespace) -> None:
     print(f"{args.env}, 16 envs x 128 steps, teacher: the chooser, {args.threads} torch threads, "
           f"{args.iterations} iterations each alternated (first dropped)")
     med = {name: float(np.median(values[1:])) for name, values in rates.items()}
+    width = max(map(len, med))
     for name, r in med.items():
-        print(f"  {name:<18} {r:>7,.0f} env-steps/s   {r / base:.2f}x view 5x1")
-    for name in ("default", "default unfused"):
+        ratio = "" if math.isnan(base) else f"   {r / base:.2f}x view 5x1"
+        print(f"  {name:<{width}} {r:>7,.0f} env-steps/s{ratio}")
+    for name in ("default", "default unfused", "default gru-visits"):
         if name in med and f"{name}, lambda 0" in med:  # lambda > 0 for the first tenth of a default run
             run = 1.0 / (0.1 / med[name] + 0.9 / med[f"{name}, lambda 0"])
             print(f"  a {name} run, lambda > 0 for its first 10 %: {run:,.0f} env-steps/s on average")
