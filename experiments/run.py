@@ -158,7 +158,9 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
             a = step_agreement(teacher_distributions(ds, teacher_id, m.get("aggregate")), ds)
             out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p}
         else:
-            _, p = parse_teacher(kind)
+            source, p = parse_teacher(kind)
+            if source == "oracle-local":  # its agreement with the full-state chooser is not known here
+                continue
             p = 0.0 if kind == "uniform" else p
             out[m["label"]] = {"teacher": kind, "teacher_top1": 1.0 if p > 0 else inv_k,
                                "teacher_p_chooser": p + (1 - p) * inv_k}

@@ -370,6 +370,8 @@ def sql(
 
   llm4marl train --env RedBlueDoors-6x6 --teacher oracle:0.5 --out runs/o50    (control: a teacher of known accuracy)
 
+  llm4marl train --env RedBlueDoors-6x6 --teacher oracle-local --out runs/ol   (a perfect teacher it can predict)
+
   llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
 
   llm4marl train --env RedBlueDoors-6x6 --out runs/mlp --actor view --hidden 64 --entropy-coef 0.01 --distill-epochs 0
@@ -384,7 +386,9 @@ def train(
         "--env-arg", help="Env keyword argument KEY=VALUE; repeatable (default with --labels: the dataset's).")] = None,
     labels: Annotated[Path | None, typer.Option(help="A labelled dataset of the same env.")] = None,
     teacher: Annotated[str | None, typer.Option(
-        help="labels | uniform | oracle | oracle:P (default: labels with --labels, else none).")] = None,
+        help="labels | uniform | oracle | oracle:P | oracle-local | oracle-local:P (oracle: the scripted chooser, "
+             "which reads the full state; oracle-local: one that decides on each agent's own memory; default: "
+             "labels with --labels, else none).")] = None,
     teacher_coef: Annotated[float | None, typer.Option(help="lambda_0 of the KL term; 0 = plain MAPPO.")] = None,
     teacher_temperature: Annotated[float | None, typer.Option(
         help="Raise the teacher's option probabilities to 1/T and renormalise: below 1 sharpens an unsure "
@@ -532,7 +536,7 @@ def evaluate(
     seed: Annotated[int, typer.Option("--seed", "-s", help="First episode seed (then seed+1, ...).")] = 20_000,
     checkpoint: Annotated[str, typer.Option(help="latest | best (by training's greedy eval).")] = "latest",
     teacher: Annotated[str | None, typer.Option(
-        help="The teacher alone: a labelled dataset DIR, or uniform | oracle | oracle:P (with --env).")] = None,
+        help="The teacher alone: a labelled dataset DIR, or uniform | oracle[-local][:P] (with --env).")] = None,
     oracle: Annotated[bool, typer.Option("--oracle", help="Evaluate the scripted chooser (with --env).")] = False,
     env: Annotated[str | None, typer.Option("--env", "-e", help="Env id, for --teacher CONTROL and --oracle.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Where eval.json goes (--teacher, --oracle).")] = None,
@@ -569,7 +573,7 @@ def evaluate(
                                           **env_kwargs)
             meta = {"teacher": teacher}
         elif env is None:
-            raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle, oracle:P) and "
+            raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle[-local][:P]) and "
                             f"--oracle need --env." if teacher else "--oracle needs --env.")
         elif teacher is not None:
             results = ev.evaluate_teacher(env, None, teacher, episodes, seed, **env_kwargs)

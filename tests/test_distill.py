@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -18,7 +19,7 @@ from llm4marl.distill.losses import (
 )
 from llm4marl.distill.schedules import linear as teacher_coef
 from llm4marl.distill.teacher import TeacherPolicy, parse_teacher, sharpen
-from llm4marl.distill.train import METRICS, TrainConfig, train
+from llm4marl.distill.train import METRICS, TrainConfig, Trainer, train
 from llm4marl.envs import make
 from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
@@ -116,6 +117,10 @@ def test_running_norm_matches_numpy():
 
 def test_teacher_sources():
     assert parse_teacher("oracle:0.25") == ("oracle", 0.25)
+    assert parse_teacher("oracle-local") == ("oracle-local", 1.0)
+    assert parse_teacher("oracle-local:0.5") == ("oracle-local", 0.5)
+    assert TeacherPolicy("oracle-local").chooser == "local" and TeacherPolicy("oracle").chooser == "full"
+    assert TeacherPolicy("uniform").chooser is None
     with pytest.raises(UserError, match="unknown --teacher 'oracle:2'"):
         parse_teacher("oracle:2")
     env = make("RedBlueDoors-6x6")
@@ -169,7 +174,6 @@ def store(labelled: Path, tmp_path: Path) -> Path:
 
 def test_training_on_text_v2_labels_looks_them_up_in_text_v2(llm, tmp_path: Path):
     from llm4marl.datasets.store import Dataset
-    from llm4marl.distill.train import Trainer
     from llm4marl.pipeline.collect import CollectConfig, collect
     from llm4marl.pipeline.label import LabelConfig, label
 
@@ -199,6 +203,19 @@ def test_tiny_training_run_from_real_labels(store, tmp_path: Path):
     assert math.isfinite(metrics[1]["eval_success_rate"])
     for name in ("config.json", "checkpoint-latest.pt", "checkpoint-best.pt"):
         assert (tmp_path / "run" / name).exists()
+
+
+def test_a_student_of_the_local_chooser(tmp_path: Path):
+    config = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", teacher="oracle-local", total_steps=2 * 32 * 2,
+                         **TINY)
+    trainer = Trainer(config)
+    assert all(tr._local is not None and tr._chooser is None for tr in trainer.trackers)
+    metrics = train(config).metrics
+    assert metrics[0]["label_hit_rate"] == 1.0 and metrics[0]["kl_to_teacher"] > 0  # a teacher at every step
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["teacher"] == "oracle-local"
+    with pytest.raises(UserError, match="no local chooser for the 'blockedunlockpickup' envs"):
+        train(TrainConfig(env="BlockedUnlockPickup", out=tmp_path / "bup", teacher="oracle-local", **TINY))
+    assert not (tmp_path / "bup").exists()  # refused before anything was written
 
 
 def _metrics(path: Path) -> list[dict]:

@@ -9,6 +9,7 @@ from multigrid.core.constants import Color, State
 from llm4marl.envs import env_ids
 from llm4marl.envs.memory import BALL, DOOR, EMPTY, KEY, LAVA, WALL
 from llm4marl.pipeline.options import VOCABULARY, admissible, parse
+from llm4marl.pipeline.oracle import choose_lockedhallway_local, choose_redbluedoors_local
 from llm4marl.pipeline.rollout import oracle_episode
 from llm4marl.pipeline.skills import FORWARD, LEFT, NOOP, PICKUP, RIGHT, TOGGLE, skill_action
 
@@ -132,3 +133,53 @@ def test_scripted_chooser_with_other_agent_counts(env_id, agents):
 @pytest.mark.parametrize("env_id", env_ids())
 def test_scripted_chooser_over_100_seeds(env_id):
     assert np.mean([oracle_episode(env_id, seed).success for seed in range(100)]) >= 0.98
+
+
+@pytest.mark.parametrize("env_id,agents", [("RedBlueDoors-6x6", 2), ("RedBlueDoors-6x6", 3),
+                                           ("LockedHallway-2Rooms", 2), ("LockedHallway-4Rooms", 2),
+                                           ("LockedHallway-4Rooms", 3), ("SimpleDoorKey", 1), ("LavaDoorKey", 1)])
+def test_the_local_chooser_solves_its_envs(env_id, agents):
+    results = [oracle_episode(env_id, seed, chooser="local", agents=agents) for seed in range(30)]
+    assert all(r.success for r in results) and all(r.choices_admissible for r in results)
+
+
+def test_on_redbluedoors_the_local_chooser_is_slower_than_the_full_one():
+    local = [oracle_episode("RedBlueDoors-6x6", seed, chooser="local").steps for seed in range(30)]
+    full = [oracle_episode("RedBlueDoors-6x6", seed).steps for seed in range(30)]
+    assert np.mean(local) > 1.5 * np.mean(full)  # agent 0 opens the red door, not whoever is nearer
+
+
+def test_the_local_lockedhallway_chooser():
+    green, blue, red = Color.green.to_index(), Color.blue.to_index(), Color.red.to_index()
+    locked, opened = State.locked.to_index(), State.open.to_index()
+    seen = ((DOOR, green, locked), (DOOR, blue, opened), (KEY, green, 0), (KEY, blue, 0), (KEY, red, 0))
+    # keys whose door is locked or unseen (red, green in colour order; not blue: its door is open),
+    # agent i the i-th
+    assert choose_lockedhallway_local(0, seen, None) == "pick up red key"
+    assert choose_lockedhallway_local(1, seen, None) == "pick up green key"
+    assert choose_lockedhallway_local(2, seen, None) == "pick up red key"
+    assert choose_lockedhallway_local(0, seen, (KEY, green)) == "open green door"
+    assert choose_lockedhallway_local(0, seen, (KEY, red)) == "explore"  # its door not seen yet
+    assert choose_lockedhallway_local(0, seen, (KEY, blue)) == "drop blue key"  # its door is open
+    assert choose_lockedhallway_local(0, ((DOOR, blue, opened),), None) == "explore"
+
+
+def test_the_local_chooser_reads_only_what_its_agent_remembers():
+    red, blue = Color.red.to_index(), Color.blue.to_index()
+    closed, opened = State.closed.to_index(), State.open.to_index()
+    both = ((DOOR, red, closed), (DOOR, blue, closed))
+    assert choose_redbluedoors_local(0, both, None) == "open red door"
+    assert choose_redbluedoors_local(1, both, None) == "go to red door"  # by index, not by who is nearer
+    assert choose_redbluedoors_local(1, ((DOOR, blue, closed),), None) == "explore"  # red never seen
+    # the blue door only once this agent has seen the red one open, whoever opened it
+    assert choose_redbluedoors_local(1, ((DOOR, red, opened), (DOOR, blue, closed)), None) == "open blue door"
+    assert choose_redbluedoors_local(0, ((DOOR, red, opened),), None) == "explore"  # blue not seen yet
+
+
+def test_no_local_chooser_is_a_clear_error():
+    from llm4marl.envs import make
+    from llm4marl.errors import UserError
+    from llm4marl.pipeline.situation import SituationTracker
+
+    with pytest.raises(UserError, match=r"no local chooser for the 'blockedunlockpickup' envs.*--teacher oracle"):
+        SituationTracker(make("BlockedUnlockPickup"), oracle="local")

@@ -117,7 +117,7 @@ def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels"
     for mode in modes:
         counts = [0, 0]
         played = play(env_id, teacher_policy(teacher, mode == "greedy", seed, counts), episodes, seed, tracker=True,
-                      oracle=source == "oracle", text_version=text_version, **env_kwargs)
+                      oracle=teacher.chooser, text_version=text_version, **env_kwargs)
         extra = {"unlabelled_steps": counts[0] / counts[1] if counts[1] else math.nan}
         results.append(_result(label, env_id, mode, episodes, seed, played, extra))
     return results

@@ -24,7 +24,8 @@ from llm4marl.pipeline.situation import SituationTracker
 Policy = Callable[[GridParallelEnv, SituationTracker | None, dict], dict[str, int]]
 
 
-def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = False, oracle: bool = False,
+def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = False,
+         oracle: bool | str | None = False,
          text_version: int = 1, **env_kwargs: Any) -> tuple[int, float, float]:
     """Run ``episodes`` episodes on seeds ``seed + i``: (successes, mean return, mean length)."""
     env = make(env_id, **env_kwargs)

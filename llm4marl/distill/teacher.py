@@ -8,7 +8,9 @@ its action). Sources:
 - ``uniform`` (a control): uniform over the admissible options, what the skills alone give;
 - ``oracle`` (a control): the scripted chooser's option;
 - ``oracle:P`` (a control of known accuracy): the chooser's option with probability P, else uniform
-  over the admissible options.
+  over the admissible options;
+- ``oracle-local``, ``oracle-local:P``: the same with the local chooser, which decides for each agent
+  on its own memory alone (``pipeline.oracle``): a perfect teacher a decentralised student can predict.
 
 With a temperature T != 1 every source's p_k becomes p_k^(1/T), renormalised (T < 1 sharpens the
 teacher, T > 1 softens it; argmax and zeros unchanged): the stored labels stay as the LLM gave them.
@@ -31,23 +33,27 @@ from llm4marl.pipeline.situation import SituationTracker
 from llm4marl.pipeline.skills import option_codes
 
 N_ACTIONS = 7
-CONTROLS = ("uniform", "oracle")
+CONTROLS = ("uniform", "oracle", "oracle-local")
+#: teacher source -> the chooser its SituationTracker runs (pipeline.situation)
+CHOOSERS = {"oracle": "full", "oracle-local": "local"}
 #: (context_id, agent) -> (options, probabilities): one teacher's labels
 LabelTable = dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]
 
 
 def parse_teacher(kind: str) -> tuple[str, float]:
-    """``"labels"``, ``"uniform"``, ``"oracle"``, ``"oracle:0.5"`` -> (source, P)."""
-    if kind in ("labels", "uniform", "oracle"):
+    """``"labels"``, ``"uniform"``, ``"oracle"``, ``"oracle:0.5"``, ``"oracle-local:0.5"`` -> (source, P)."""
+    if kind in ("labels", *CONTROLS):
         return kind, 1.0
-    if kind.startswith("oracle:"):
+    source, _, value = kind.partition(":")
+    if source in CHOOSERS and value:
         try:
-            p = float(kind.split(":", 1)[1])
+            p = float(value)
         except ValueError:
             p = -1.0
         if 0.0 <= p <= 1.0:
-            return "oracle", p
-    raise UserError(f"unknown --teacher {kind!r}; choose labels, uniform, oracle or oracle:P with P in [0, 1].")
+            return source, p
+    raise UserError(f"unknown --teacher {kind!r}; choose labels, uniform, oracle, oracle-local, or oracle:P / "
+                    f"oracle-local:P with P in [0, 1].")
 
 
 class TeacherPolicy:
@@ -56,6 +62,8 @@ class TeacherPolicy:
                  text_version: int = 1, temperature: float = 1.0) -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
+        #: the chooser the trackers must run for this teacher: "full", "local" or None
+        self.chooser = CHOOSERS.get(self.source)
         if not temperature > 0:
             raise UserError(f"--teacher-temperature must be > 0 (1: the teacher as labelled), not {temperature}.")
         self.temperature = temperature

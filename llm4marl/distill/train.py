@@ -118,8 +118,8 @@ class Trainer:
         self.student_return = schedules.RunningReturn()
         self.plateau = schedules.Plateau(config.teacher_coef)
         self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
-        oracle = self.teacher is not None and self.teacher.source == "oracle"
-        self.trackers = [SituationTracker(env, oracle=oracle, text_version=text_version) for env in self.envs]
+        chooser = None if self.teacher is None else self.teacher.chooser
+        self.trackers = [SituationTracker(env, oracle=chooser, text_version=text_version) for env in self.envs]
         self.episodes_started = 0
         self.env_steps = 0
         self.iteration_done = 0
@@ -202,7 +202,7 @@ class Trainer:
         counts = [0, 0]
         _, ret, _ = play(self.env_id, teacher_policy(self.teacher, False, TRAIN_EVAL_SEED, counts),
                          self.config.eval_episodes, TRAIN_EVAL_SEED, tracker=True,
-                         oracle=self.teacher.source == "oracle", text_version=self.teacher.text_version,
+                         oracle=self.teacher.chooser, text_version=self.teacher.text_version,
                          **self.config.env_kwargs)
         return ret
 

@@ -9,6 +9,13 @@ the agent becomes ``explore`` too. Rolled out with the skills it solves every re
 
 A chooser is ``choose(world, seen, carrying) -> list[str]``, keyed by the env spec's ``family``.
 Add yours with :func:`register_chooser`.
+
+A *local* chooser (``--teacher oracle-local``) decides for one agent on what that agent remembers
+alone -- the objects of its own map with their last seen state, what it holds, its index -- and
+coordinates by index, not by who is nearest: so a student that sees only its own view and memory can
+predict it, which the full-state chooser is not (on RedBlueDoors the full-state chooser tells the
+agent waiting at the blue door to open it the moment the red door opens behind its back). It is
+``choose(agent, objects, held) -> str``; add yours with :func:`register_local_chooser`.
 """
 
 from __future__ import annotations
@@ -20,12 +27,15 @@ from multigrid.base import MultiGridEnv
 from multigrid.core.constants import Color
 
 from llm4marl.envs.memory import BALL, BOX, DOOR, KEY
+from llm4marl.errors import UserError
 from llm4marl.pipeline.options import CLOSED, EXPLORE, LOCKED, OPEN, WAIT
 from llm4marl.pipeline.text import object_name
 
 Seen = frozenset[tuple[int, int]]  # (type, colour) of the objects an agent remembers
 Held = tuple[int, int] | None
 Chooser = Callable[[MultiGridEnv, Sequence[Seen], Sequence[Held]], list[str]]
+Remembered = Sequence[tuple[int, int, int]]  # (type, colour, last seen state) of an agent's remembered objects
+LocalChooser = Callable[[int, Remembered, Held], str]
 
 RED, BLUE = Color.red.to_index(), Color.blue.to_index()
 
@@ -168,6 +178,19 @@ def choose_blockedunlockpickup(world: MultiGridEnv, seen: Sequence[Seen], carryi
     return out
 
 
+def choose_redbluedoors_local(agent: int, objects: Remembered, held: Held) -> str:
+    """Agent 0 opens the red door, the others go to it; whoever has seen it open opens the blue one.
+    (Twice the chooser's steps, 13 against 7 on average, and as sure: the trigger for the blue door
+    is something its opener saw.)"""
+    state = {(t, c): s for t, c, s in objects}
+    red, blue = state.get((DOOR, RED)), state.get((DOOR, BLUE))
+    if red is None:
+        return EXPLORE
+    if red != OPEN:
+        return f"open {object_name(DOOR, RED)}" if agent == 0 else f"go to {object_name(DOOR, RED)}"
+    return EXPLORE if blue is None else f"open {object_name(DOOR, BLUE)}"
+
+
 _CHOOSERS: dict[str, Chooser] = {
     "doorkey": choose_doorkey,
     "redbluedoors": choose_redbluedoors,
@@ -185,3 +208,57 @@ def chooser_for(family: str) -> Chooser:
         return _CHOOSERS[family]
     except KeyError:
         raise KeyError(f"no scripted chooser for env family {family!r}; known: {sorted(_CHOOSERS)}") from None
+
+
+def choose_doorkey_local(agent: int, objects: Remembered, held: Held) -> str:
+    """Pick up the key once seen, then open the door once seen (the chooser's rule, for any agent)."""
+    door = next(((t, c) for t, c, _ in objects if t == DOOR), None)
+    if held is not None:
+        if held[0] == KEY:
+            return EXPLORE if door is None else f"open {object_name(*door)}"
+        return f"drop {object_name(*held)}"
+    key = next(((t, c) for t, c, _ in objects if t == KEY), None)
+    return EXPLORE if key is None else f"pick up {object_name(*key)}"
+
+
+def choose_lockedhallway_local(agent: int, objects: Remembered, held: Held) -> str:
+    """Holding a key: open its door once seen locked, drop it once that door is open. Hands empty:
+    pick up a remembered key whose door is locked or not seen yet -- agent i the i-th of them (mod
+    their number), so two agents that remember the same keys go for different ones. With two to four
+    agents it solves every episode (``benchmarks/oracle.py --chooser local``); with one agent on
+    LockedHallway-4Rooms / -6Rooms 0.92 / 0.84 of them: the key it goes for can lie behind another
+    key in a narrow room, where the full-state chooser takes the nearest reachable one."""
+    doors = {c: s for t, c, s in objects if t == DOOR}
+    if held is not None:
+        if held[0] == KEY and doors.get(held[1]) == LOCKED:
+            return f"open {object_name(DOOR, held[1])}"
+        if held[0] == KEY and held[1] not in doors:
+            return EXPLORE
+        return f"drop {object_name(*held)}"
+    wanted = sorted({c for t, c, _ in objects if t == KEY and doors.get(c, LOCKED) == LOCKED})
+    return f"pick up {object_name(KEY, wanted[agent % len(wanted)])}" if wanted else EXPLORE
+
+
+_LOCAL_CHOOSERS: dict[str, LocalChooser] = {
+    "doorkey": choose_doorkey_local,
+    "redbluedoors": choose_redbluedoors_local,
+    "lockedhallway": choose_lockedhallway_local,
+}
+
+
+#: the env families that have a local chooser (a view of the registry)
+LOCAL_FAMILIES = _LOCAL_CHOOSERS.keys()
+
+
+def register_local_chooser(family: str, chooser: LocalChooser) -> None:
+    _LOCAL_CHOOSERS[family] = chooser
+
+
+def local_chooser_for(family: str) -> LocalChooser:
+    """The family's local chooser; a UserError naming the families that have one if it has none."""
+    try:
+        return _LOCAL_CHOOSERS[family]
+    except KeyError:
+        raise UserError(f"--teacher oracle-local: no local chooser for the {family!r} envs yet (there is one for "
+                        f"{', '.join(sorted(_LOCAL_CHOOSERS))}); use --teacher oracle, the full-state "
+                        f"chooser.") from None

@@ -17,11 +17,12 @@ class Episode:
     choices_admissible: bool  # every option the chooser gave was admissible for its agent
 
 
-def oracle_episode(env_id: str, seed: int, **env_kwargs: Any) -> Episode:
-    """One episode of every agent running the scripted chooser's option through its skill."""
+def oracle_episode(env_id: str, seed: int, chooser: str = "full", **env_kwargs: Any) -> Episode:
+    """One episode of every agent running the scripted chooser's option through its skill
+    (``chooser``: "full", the full-state one, or "local", the one that reads each agent's memory)."""
     env = make(env_id, **env_kwargs)
     obs, _ = env.reset(seed=seed)
-    tracker = SituationTracker(env)
+    tracker = SituationTracker(env, oracle=chooser)
     tracker.reset(obs)
     steps, total, admissible = 0, 0.0, True
     names = env.possible_agents

@@ -16,7 +16,7 @@ from llm4marl.envs.memory import DOOR, EMPTY, KEY, UNSEEN, AgentMemory, seen_obj
 from llm4marl.envs.registry import resolve
 from llm4marl.pipeline import text as textmod
 from llm4marl.pipeline.options import admissible, parse
-from llm4marl.pipeline.oracle import chooser_for
+from llm4marl.pipeline.oracle import chooser_for, local_chooser_for
 from llm4marl.pipeline.skills import option_codes, skill_actions_kernel, skill_mixture
 
 _CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
@@ -30,9 +30,12 @@ class SituationTracker:
     After each call: ``texts[a]``, ``context_id``, ``options[a]`` (admissible option strings),
     ``oracle[a]`` (the chooser's option, one of ``options[a]``), ``carrying[a]`` ((type, colour) or
     None) for every agent index ``a``.
+
+    ``oracle``: which chooser fills ``oracle``: True or ``"full"`` the full-state one, ``"local"`` the
+    one that decides on each agent's own memory (``pipeline.oracle``), False or None none (faster).
     """
 
-    def __init__(self, env: GridParallelEnv, oracle: bool = True, text_version: int = 1) -> None:
+    def __init__(self, env: GridParallelEnv, oracle: bool | str | None = True, text_version: int = 1) -> None:
         if text_version not in textmod.TEXT_VERSIONS:
             raise ValueError(f"text version {text_version} is not one of {textmod.TEXT_VERSIONS}")
         self.env = env
@@ -41,7 +44,11 @@ class SituationTracker:
         self.text_version = text_version
         self._says_nearest = text_version >= 2 and self.n > 1
         self.memory = AgentMemory(self.n, world.width, world.height)
-        self._chooser = chooser_for(resolve(env.env_id).family) if oracle else None
+        if oracle not in (True, False, None, "full", "local"):
+            raise ValueError(f"oracle must be a bool, None, 'full' or 'local', not {oracle!r}")
+        family = resolve(env.env_id).family
+        self._chooser = chooser_for(family) if oracle in (True, "full") else None
+        self._local = local_chooser_for(family) if oracle == "local" else None
         self._images = np.zeros((self.n, env.view_size, env.view_size, 3), dtype=np.uint8)
         self._text_cache: dict[tuple, str] = {}
         self._id_cache: dict[tuple[str, ...], str] = {}
@@ -123,6 +130,10 @@ class SituationTracker:
         self.context_id = cid
         if self._chooser is not None:
             self._choose()
+        elif self._local is not None:
+            for a in range(self.n):
+                choice = self._local(a, self.objects[a], self.carrying[a])
+                self.oracle[a] = choice if choice in self.options[a] else "explore"
 
     def _errand_cells(self, a: int) -> tuple[tuple[int, int, np.ndarray], ...]:
         types = self.memory.maps[a][..., 0]
