@@ -124,6 +124,26 @@ def test_agreement_on_a_hand_made_case():
     assert base["text-only ceiling"].top1 == pytest.approx((0.75 + 1 + 1) / 3)
 
 
+def test_local_targets_replay_a_dataset(tmp_path: Path):
+    import duckdb
+
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.pipeline.collect import CollectConfig, collect
+    from llm4marl.pipeline.quality import local_targets, oracle_targets
+
+    collect(CollectConfig(env="RedBlueDoors-6x6", out=tmp_path / "d", episodes=6, policy="skills", seed=4))
+    ds = Dataset.open(tmp_path / "d")
+    local, full = local_targets(ds), oracle_targets(ds)
+    assert local.keys() == full.keys()
+    assert all(t.share == 1.0 for t in local.values())  # one option per (context, agent): it reads the text's facts
+    assert any(local[k].option != full[k].option for k in local)  # RedBlueDoors: the two choosers differ
+    glob = ds.sql_glob("observations")
+    first = duckdb.sql(f"select context_id, options from read_parquet({glob}) where step = 0 and agent = 1"
+                       ).fetchall()
+    for cid, options in first:  # at the start nobody has seen a door open: agent 1 heads for the red door
+        assert local[(cid, 1)].option in ("go to red door", "explore") and local[(cid, 1)].option in options
+
+
 def test_debate_lines_say_the_others_choices_in_three_styles():
     said = {0: (OPTS, [0.05, 0.25, 0.6, 0.0, 0.1]), 1: (("explore", "wait"), [0.5, 0.5]), 2: (("wait",), [1.0])}
     assert debate_lines(said, 1) == "Agent 1 performs open red door.\nAgent 3 performs wait.\n"

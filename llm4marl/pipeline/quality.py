@@ -4,6 +4,10 @@ The chooser's option depends on the full state, not only on the text an agent re
 RedBlueDoors whichever agent is nearer opens the red door), so one (context, agent) can carry several
 ``oracle_option``s. The target of a (context, agent) is its most frequent one; ``ceiling`` is the
 share of its rows that agree with it: what a perfect text-only teacher would score.
+
+The local chooser (``--teacher oracle-local``) decides on what each agent remembers, which its text
+says, so its target is one option per (context, agent): :func:`local_targets` replays a dataset's
+episodes (its seeds and recorded actions) to find them.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from dataclasses import dataclass
 import duckdb
 
 from llm4marl.datasets.store import Dataset
+from llm4marl.errors import UserError
 
 Key = tuple[str, int]  # (context_id, agent)
 
@@ -99,3 +104,52 @@ def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]],
         p_sum += count * (probs[options.index(target)] if target in options else 0.0)
         n += count
     return Agreement(top1 / n, p_sum / n, n) if n else Agreement(float("nan"), float("nan"), 0)
+
+
+def local_targets(dataset: Dataset) -> dict[Key, Target]:
+    """The local chooser's option per (context, agent) of a dataset, found by replaying each of its
+    episodes from its seed with the recorded actions (a UserError if a replay leaves the recorded
+    situations: the dataset was made by other env code)."""
+    from llm4marl.envs import make, resolve
+    from llm4marl.pipeline.situation import SituationTracker
+
+    env_spec = dataset.manifest["env"]
+    defaults = resolve(env_spec["id"]).defaults  # the manifest holds them too; make() takes only the others
+    rows = duckdb.sql(f"""select run, episode, step, agent, seed, action, context_id
+                          from read_parquet({dataset.sql_glob("observations")})
+                          order by run, episode, step, agent""").fetchall()
+    env = make(env_spec["id"], **{k: v for k, v in env_spec.get("kwargs", {}).items()
+                                  if k not in defaults or defaults[k] != v})
+    names = env.possible_agents
+    counts: dict[Key, Counter[str]] = {}
+    tracker = None
+    episode = None
+    i = 0
+    while i < len(rows):
+        run, ep, step = rows[i][:3]
+        j = i
+        while j < len(rows) and rows[j][:3] == (run, ep, step):
+            j += 1
+        if (run, ep) != episode:
+            episode = (run, ep)
+            obs, _ = env.reset(seed=rows[i][4])
+            tracker = SituationTracker(env, oracle="local", text_version=dataset.text_version)
+            tracker.reset(obs)
+        assert tracker is not None
+        actions = {}
+        for _, _, _, agent, _, action, cid in rows[i:j]:
+            if cid != tracker.context_id:
+                raise UserError(f"replaying episode {ep} of run {run} left its recorded situations at step {step}: "
+                                f"the dataset was made by other env or text code; collect it again.")
+            counts.setdefault((cid, agent), Counter())[tracker.oracle[agent]] += 1
+            actions[names[agent]] = int(action)
+        obs, *_ = env.step(actions)
+        if env.agents:
+            tracker.update(obs)
+        i = j
+    env.close()
+    out = {}
+    for key, counter in counts.items():
+        (option, n), total = counter.most_common(1)[0], sum(counter.values())
+        out[key] = Target(option, n / total, total)
+    return out
