@@ -136,15 +136,19 @@ def alone_eval(env: str, entry: dict[str, Any], data: str | None, teacher_id: st
 # -- the teacher's agreement with the chooser, for the table --------------------------------------------
 def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None) -> dict[str, dict[str, float]]:
     """Per method label: the teacher's top-1 agreement with the scripted chooser and the mean
-    probability it gives the chooser's option, per agent-step of the env's dataset."""
+    probability it gives the chooser's option, per agent-step of the env's dataset. The chooser is
+    ``[quality] chooser``: "full" (default) or "local" (``--teacher oracle-local``'s); the controls of
+    the other chooser are left out (their agreement with this one is not known)."""
     import duckdb
 
     from llm4marl.datasets.store import Dataset
     from llm4marl.distill.teacher import parse_teacher
     from llm4marl.pipeline.label import teacher_distributions
-    from llm4marl.pipeline.quality import step_agreement
+    from llm4marl.pipeline.quality import local_targets, step_agreement
 
+    chooser = exp.get("quality", {}).get("chooser", "full")
     ds = Dataset.open(data)
+    targets = local_targets(ds) if chooser == "local" else None
     rows = f"read_parquet({ds.sql_glob('observations')})"
     inv_k = duckdb.sql(f"select avg(1.0 / len(options)) from {rows}").fetchall()[0][0]  # uniform's expected top-1
     out = {}
@@ -155,11 +159,11 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
         if kind == "labels":
             if teacher_id is None:
                 continue
-            a = step_agreement(teacher_distributions(ds, teacher_id, m.get("aggregate")), ds)
+            a = step_agreement(teacher_distributions(ds, teacher_id, m.get("aggregate")), ds, targets)
             out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p}
         else:
             source, p = parse_teacher(kind)
-            if source == "oracle-local":  # its agreement with the full-state chooser is not known here
+            if source == {"full": "oracle-local", "local": "oracle"}[chooser]:  # the other chooser's control
                 continue
             p = 0.0 if kind == "uniform" else p
             out[m["label"]] = {"teacher": kind, "teacher_top1": 1.0 if p > 0 else inv_k,
@@ -167,7 +171,7 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     return out
 
 
-def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
+def quality_plot(groups: list[dict[str, Any]], path: Path, chooser: str = "full") -> None:
     """Steps to 90 % and normalised AULC against the teacher's probability on the chooser's option."""
     import matplotlib
 
@@ -186,7 +190,8 @@ def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
                            (axes[1], "normalised_aulc", "normalised AULC (mean)")):
         xs = [g["teacher_p_chooser"] for g in controls]
         ys = [g.get(key, math.nan) for g in controls]
-        ax.plot(xs, ys, "o-", color="tab:blue", label="oracle:P teachers (P = 0 is uniform)")
+        ax.plot(xs, ys, "o-", color="tab:blue",
+                label=f"{'oracle-local' if chooser == 'local' else 'oracle'}:P teachers (P = 0 is uniform)")
         for g, x, y in zip(controls, xs, ys, strict=True):
             seeds = g.get(key + "_per_seed", [])
             ax.scatter([x] * len(seeds), seeds, s=10, color="tab:blue", alpha=0.35)
@@ -201,7 +206,8 @@ def quality_plot(groups: list[dict[str, Any]], path: Path) -> None:
                        marker="*", s=30, color="tab:red", alpha=0.4)
         if base is not None and not math.isnan(base.get(key, math.nan)):
             ax.axhline(base[key], color="grey", ls="--", lw=1, label=f"{base['label']} (no teacher)")
-        ax.set_xlabel("teacher's mean probability on the scripted chooser's option")
+        ax.set_xlabel(f"teacher's mean probability on the {'local' if chooser == 'local' else 'scripted'} "
+                      f"chooser's option")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
     from matplotlib.ticker import FuncFormatter
@@ -346,7 +352,8 @@ def main() -> None:
     rep = report(paths, results, exp.get("title", name), extra, columns)
     if "quality" in exp:
         for env in dict.fromkeys(g["env"] for g in rep.groups):
-            quality_plot([g for g in rep.groups if g["env"] == env], results / f"quality-{env}.png")
+            quality_plot([g for g in rep.groups if g["env"] == env], results / f"quality-{env}.png",
+                         exp["quality"].get("chooser", "full"))
     timing["total_s"] = time.perf_counter() - started
     write_timing(results / "timing.json", f"python experiments/run.py {args.experiment} --jobs {args.jobs}", timing,
                  rep.groups, [data[env][0] for env in exp["envs"]])

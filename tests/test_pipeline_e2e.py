@@ -39,6 +39,48 @@ def test_collect_label_train_eval_report(tmp_path: Path):
     assert (tmp_path / "rep" / "curves-RedBlueDoors-6x6-v1.png").stat().st_size > 10_000
 
 
+def test_a_quality_table_against_the_local_chooser(tmp_path: Path):
+    exp = tmp_path / "local.toml"
+    exp.write_text("""
+name = "local"
+title = "tiny local quality table"
+envs = ["RedBlueDoors-6x6"]
+seeds = [0]
+eval_episodes = 2
+[quality]
+plot = true
+chooser = "local"
+[collect]
+episodes = 2
+policy = "skills"
+[label]
+enabled = false
+[train]
+total_steps = 256
+num_envs = 2
+rollout_steps = 64
+epochs = 1
+[[method]]
+label = "MAPPO"
+teacher_coef = 0.0
+[[method]]
+label = "MAPPO+oracle-local:0.5"
+teacher = "oracle-local:0.5"
+[[method]]
+label = "MAPPO+oracle"
+teacher = "oracle"
+""")
+    cmd = [sys.executable, str(ROOT / "experiments" / "run.py"), str(exp), "--jobs", "1",
+           "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (tmp_path / "results" / "quality-RedBlueDoors-6x6-v1.png").stat().st_size > 10_000
+    groups = {g["label"]: g for g in json.loads((tmp_path / "results" / "report.json").read_text())}
+    assert groups["MAPPO+oracle-local:0.5"]["teacher_top1"] == 1.0
+    assert 0.5 < groups["MAPPO+oracle-local:0.5"]["teacher_p_chooser"] < 1
+    assert "teacher_top1" not in groups["MAPPO+oracle"]  # the full-state chooser's control: not on this axis
+
+
 def test_experiments_driver_runs_a_table_and_resumes(tmp_path: Path):
     exp = tmp_path / "tiny.toml"
     exp.write_text("""

@@ -129,7 +129,7 @@ def test_local_targets_replay_a_dataset(tmp_path: Path):
 
     from llm4marl.datasets.store import Dataset
     from llm4marl.pipeline.collect import CollectConfig, collect
-    from llm4marl.pipeline.quality import local_targets, oracle_targets
+    from llm4marl.pipeline.quality import local_targets, oracle_targets, step_agreement
 
     collect(CollectConfig(env="RedBlueDoors-6x6", out=tmp_path / "d", episodes=6, policy="skills", seed=4))
     ds = Dataset.open(tmp_path / "d")
@@ -137,6 +137,9 @@ def test_local_targets_replay_a_dataset(tmp_path: Path):
     assert local.keys() == full.keys()
     assert all(t.share == 1.0 for t in local.values())  # one option per (context, agent): it reads the text's facts
     assert any(local[k].option != full[k].option for k in local)  # RedBlueDoors: the two choosers differ
+    perfect = {k: ((t.option, "wait"), [1.0, 0.0]) for k, t in local.items()}  # the local chooser as a teacher
+    assert step_agreement(perfect, ds, local).top1 == 1.0
+    assert step_agreement(perfect, ds).top1 < 1.0  # against each row's full-state option
     glob = ds.sql_glob("observations")
     first = duckdb.sql(f"select context_id, options from read_parquet({glob}) where step = 0 and agent = 1"
                        ).fetchall()

@@ -86,10 +86,12 @@ def baselines(options: Mapping[Key, Sequence[str]], targets: Mapping[Key, Target
             "text-only ceiling": Agreement(ceiling, ceiling, len(keys))}
 
 
-def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]], dataset: Dataset) -> Agreement:
+def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]], dataset: Dataset,
+                   targets: Mapping[Key, Target] | None = None) -> Agreement:
     """Per agent-step top-1 agreement with the chooser over a dataset's observations (each row its
-    own ``oracle_option``), over the rows the teacher has a distribution for: how often the teacher's
-    favourite is what the chooser did in the situations the data holds."""
+    own ``oracle_option``, or with ``targets`` its (context, agent)'s target, e.g. ``local_targets``),
+    over the rows the teacher has a distribution for: how often the teacher's favourite is what the
+    chooser did in the situations the data holds."""
     rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
                           from read_parquet({dataset.sql_glob("observations")}) group by all""").fetchall()
     top1 = p_sum = 0.0
@@ -98,6 +100,8 @@ def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]],
         found = teacher.get((cid, agent))
         if found is None:
             continue
+        if targets is not None:
+            target = targets[(cid, agent)].option
         options, probs = found
         best = max(range(len(options)), key=lambda i: (probs[i], -i))
         top1 += count * (options[best] == target)
