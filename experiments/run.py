@@ -138,11 +138,12 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     """Per method label: the teacher's top-1 agreement with the scripted chooser and the mean
     probability it gives the chooser's option, per agent-step of the env's dataset. The chooser is
     ``[quality] chooser``: "full" (default) or "local" (``--teacher oracle-local``'s); the controls of
-    the other chooser are left out (their agreement with this one is not known)."""
+    the other chooser are left out (their agreement with this one is not known). Labels are measured
+    as the student reads them: sharpened by the method's ``teacher_temperature``."""
     import duckdb
 
     from llm4marl.datasets.store import Dataset
-    from llm4marl.distill.teacher import parse_teacher
+    from llm4marl.distill.teacher import parse_teacher, sharpen
     from llm4marl.pipeline.label import teacher_distributions
     from llm4marl.pipeline.quality import local_targets, step_agreement
 
@@ -159,7 +160,10 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
         if kind == "labels":
             if teacher_id is None:
                 continue
-            a = step_agreement(teacher_distributions(ds, teacher_id, m.get("aggregate")), ds, targets)
+            temperature = m.get("teacher_temperature", exp.get("train", {}).get("teacher_temperature", 1.0))
+            labels = {k: (o, sharpen(p, temperature))
+                      for k, (o, p) in teacher_distributions(ds, teacher_id, m.get("aggregate")).items()}
+            a = step_agreement(labels, ds, targets)
             out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p}
         else:
             source, p = parse_teacher(kind)

@@ -140,3 +140,31 @@ oracle = true
     bad = subprocess.run([*cmd, "--seeds", "7"], capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "seed(s) 7 not in" in bad.stderr
     assert {p: p.stat().st_mtime_ns for p in trained.rglob("*") if p.is_file()} == before
+
+
+def test_the_quality_axis_reads_labels_as_the_student_does(labelled: Path):
+    """A method's teacher_temperature (its own, else [train]'s) sharpens the labels its agreement is
+    measured on: top-1 stays, mean P is that of the sharpened distributions."""
+    import importlib.util
+
+    from llm4marl.datasets.store import Dataset
+    from llm4marl.distill.teacher import sharpen
+    from llm4marl.pipeline.label import teacher_distributions
+    from llm4marl.pipeline.quality import step_agreement
+
+    spec = importlib.util.spec_from_file_location("experiments_run", ROOT / "experiments" / "run.py")
+    run = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run)
+    ds = Dataset.open(labelled)
+    teacher_id = next(iter(ds.manifest["counts"]["labels_per_teacher"]))
+    labels = teacher_distributions(ds, teacher_id)
+    exp = {"method": [{"label": "as labelled", "teacher": "labels"},
+                      {"label": "T = 0.25", "teacher": "labels", "teacher_temperature": 0.25}]}
+    got = run.agreements(exp, "RedBlueDoors-6x6", labelled, teacher_id)
+    got |= run.agreements({**exp, "method": [{"label": "[train]'s T", "teacher": "labels"}],
+                           "train": {"teacher_temperature": 0.5}}, "RedBlueDoors-6x6", labelled, teacher_id)
+    for name, t in (("as labelled", 1.0), ("T = 0.25", 0.25), ("[train]'s T", 0.5)):
+        want = step_agreement({k: (o, sharpen(p, t)) for k, (o, p) in labels.items()}, ds)
+        assert got[name]["teacher_p_chooser"] == want.mean_p and got[name]["teacher_top1"] == want.top1
+    assert got["T = 0.25"]["teacher_top1"] == got["as labelled"]["teacher_top1"]
+    assert got["T = 0.25"]["teacher_p_chooser"] != got["as labelled"]["teacher_p_chooser"]
