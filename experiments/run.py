@@ -139,12 +139,14 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     probability it gives the chooser's option, per agent-step of the env's dataset. The chooser is
     ``[quality] chooser``: "full" (default) or "local" (``--teacher oracle-local``'s); the controls of
     the other chooser are left out (their agreement with this one is not known). Labels are measured
-    as the student reads them: sharpened by the method's ``teacher_temperature``."""
+    as the student reads them: without the options ``avoid_failures`` takes out, then sharpened by the
+    method's ``teacher_temperature``."""
     import duckdb
 
     from llm4marl.datasets.store import Dataset
-    from llm4marl.distill.teacher import parse_teacher, sharpen
+    from llm4marl.distill.teacher import avoid, parse_teacher, sharpen
     from llm4marl.pipeline.label import teacher_distributions
+    from llm4marl.pipeline.outcomes import failing_options
     from llm4marl.pipeline.quality import local_targets, step_agreement
 
     chooser = exp.get("quality", {}).get("chooser", "full")
@@ -152,19 +154,32 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     targets = local_targets(ds) if chooser == "local" else None
     rows = f"read_parquet({ds.sql_glob('observations')})"
     inv_k = duckdb.sql(f"select avg(1.0 / len(options)) from {rows}").fetchall()[0][0]  # uniform's expected top-1
+    train = exp.get("train", {})
+    vetoes = failing_options(ds) if any(m.get("avoid_failures", train.get("avoid_failures", False))
+                                        for m in exp.get("method", [])) else {}
     out = {}
     for m in [*exp.get("method", []), *exp.get("alone", [])]:
         kind = m.get("teacher")
         if kind is None or m.get("teacher_coef", 1.0) == 0:
             continue
+        veto = vetoes if m.get("avoid_failures", train.get("avoid_failures", False)) else {}
         if kind == "labels":
             if teacher_id is None:
                 continue
-            temperature = m.get("teacher_temperature", exp.get("train", {}).get("teacher_temperature", 1.0))
-            labels = {k: (o, sharpen(p, temperature))
+            temperature = m.get("teacher_temperature", train.get("teacher_temperature", 1.0))
+            labels = {k: (o, sharpen(avoid(o, p, veto.get(k, frozenset())), temperature))
                       for k, (o, p) in teacher_distributions(ds, teacher_id, m.get("aggregate")).items()}
             a = step_agreement(labels, ds, targets)
-            out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p}
+            out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p,
+                               "avoid_failures": bool(veto)}
+        elif kind == "uniform" and veto:  # uniform over what is left: its expected top-1 is its P
+            table = {(cid, agent): (tuple(options), avoid(options, [1.0 / len(options)] * len(options),
+                                                           veto.get((cid, agent), frozenset())))
+                     for cid, agent, options in duckdb.sql(f"select distinct context_id, agent, options "
+                                                           f"from {rows}").fetchall()}
+            a = step_agreement(table, ds, targets)
+            out[m["label"]] = {"teacher": kind, "teacher_top1": a.mean_p, "teacher_p_chooser": a.mean_p,
+                               "avoid_failures": True}
         else:
             source, p = parse_teacher(kind)
             if source == {"full": "oracle-local", "local": "oracle"}[chooser]:  # the other chooser's control
@@ -173,6 +188,10 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
             out[m["label"]] = {"teacher": kind, "teacher_top1": 1.0 if p > 0 else inv_k,
                                "teacher_p_chooser": p + (1 - p) * inv_k}
     return out
+
+
+#: the LLM rows' colours on the quality plot (the controls' curve is tab:blue)
+LLM_COLOURS = ("tab:red", "tab:orange", "tab:purple", "tab:green", "tab:brown", "tab:pink", "tab:olive")
 
 
 def quality_plot(groups: list[dict[str, Any]], path: Path, chooser: str = "full") -> None:
@@ -184,11 +203,12 @@ def quality_plot(groups: list[dict[str, Any]], path: Path, chooser: str = "full"
 
     from llm4marl.datasets.files import atomic_write
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     trained = [g for g in groups if "normalised_aulc" in g]  # not the teachers evaluated alone
-    controls = sorted((g for g in trained if g.get("teacher") not in (None, "labels")),
+    controls = sorted((g for g in trained if g.get("teacher") not in (None, "labels") and not g.get("avoid_failures")),
                       key=lambda g: g["teacher_p_chooser"])
-    llm = [g for g in trained if g.get("teacher") == "labels"]
+    llm = [g for g in trained if g.get("teacher") == "labels" or g.get("avoid_failures")]  # each a point of its own
+    legend_rows = math.ceil((len(llm) + 2) / 2)  # the LLM rows, the controls' curve, the baseline; two columns
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4 + 0.2 * legend_rows))
     base = next((g for g in trained if g.get("teacher") is None), None)
     for ax, key, title in ((axes[0], "steps_to_90", "env steps to 90 % training success (median)"),
                            (axes[1], "normalised_aulc", "normalised AULC (mean)")):
@@ -202,12 +222,14 @@ def quality_plot(groups: list[dict[str, Any]], path: Path, chooser: str = "full"
             if not math.isnan(y):
                 ax.annotate(g["label"].replace("MAPPO+", ""), (x, y), textcoords="offset points", xytext=(4, 4),
                             fontsize=7)
-        for g in llm:
-            y = g.get(key, math.nan)
-            ax.scatter([g["teacher_p_chooser"]], [y], marker="*", s=180, color="tab:red", zorder=5,
+        for i, g in enumerate(llm):  # each LLM row its own colour and marker: several may sit close together
+            y, colour = g.get(key, math.nan), LLM_COLOURS[i % len(LLM_COLOURS)]
+            marker = "*DPXv^"[i // len(LLM_COLOURS) % 6]
+            ax.scatter([g["teacher_p_chooser"]], [y], marker=marker, s=180 if marker == "*" else 80, color=colour,
+                       zorder=5, edgecolors="black", linewidths=0.4,
                        label=f"{g['label']} (top-1 agreement {g['teacher_top1']:.2f})")
             ax.scatter([g["teacher_p_chooser"]] * len(g.get(key + "_per_seed", [])), g.get(key + "_per_seed", []),
-                       marker="*", s=30, color="tab:red", alpha=0.4)
+                       marker=marker, s=30, color=colour, alpha=0.4)
         if base is not None and not math.isnan(base.get(key, math.nan)):
             ax.axhline(base[key], color="grey", ls="--", lw=1, label=f"{base['label']} (no teacher)")
         ax.set_xlabel(f"teacher's mean probability on the {'local' if chooser == 'local' else 'scripted'} "
@@ -217,10 +239,11 @@ def quality_plot(groups: list[dict[str, Any]], path: Path, chooser: str = "full"
     from matplotlib.ticker import FuncFormatter
 
     axes[0].yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v / 1e3:g}k"))
-    axes[0].legend(fontsize=7, loc="best")
-    fig.text(0.5, -0.02, "small dots: single seeds (a seed that never reached 90 % is not drawn)", ha="center",
-             fontsize=8)
-    fig.tight_layout()
+    height = 4 + 0.2 * legend_rows
+    fig.text(0.5, 1 - 0.05 / height, "small dots: single seeds (a seed that never reached 90 % is not drawn)",
+             ha="center", va="top", fontsize=8)
+    fig.tight_layout(rect=(0, (0.15 + 0.17 * legend_rows) / height, 1, 1 - 0.25 / height))
+    fig.legend(*axes[0].get_legend_handles_labels(), fontsize=7, loc="lower center", ncol=2, frameon=False)
     atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png"))
     plt.close(fig)
 
@@ -314,9 +337,10 @@ def main() -> None:
             settings = {**stage(exp, env, "train"), **{k: v for k, v in m.items() if k != "label"}}
             uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
                                                                    settings.get("teacher_coef", 1.0) > 0)
+            reads_data = uses_labels or settings.get("avoid_failures", False)  # its exploratory episodes
             for seed in exp["seeds"]:
                 cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed, "threads": 1,
-                       "label": m["label"], "labels": str(path) if uses_labels else None,
+                       "label": m["label"], "labels": str(path) if reads_data else None,
                        "teacher_id": teacher_id if uses_labels else None, **settings}
                 if not uses_labels:
                     cfg.pop("teacher_id")

@@ -366,6 +366,9 @@ def sql(
 
   llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --out runs/llm       (distilled from the LLM labels)
 
+  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --avoid-failures --teacher-temperature 0.25 --out runs/llm-af
+                                       (the LLM without the options its exploratory episodes show to fail, sharpened)
+
   llm4marl train --env RedBlueDoors-6x6 --teacher uniform --out runs/uniform   (control: the skills alone)
 
   llm4marl train --env RedBlueDoors-6x6 --teacher oracle:0.5 --out runs/o50    (control: a teacher of known accuracy)
@@ -393,6 +396,10 @@ def train(
     teacher_temperature: Annotated[float | None, typer.Option(
         help="Raise the teacher's option probabilities to 1/T and renormalise: below 1 sharpens an unsure "
              "teacher (default 1: as labelled).")] = None,
+    avoid_failures: Annotated[bool | None, typer.Option(
+        "--avoid-failures/--no-avoid-failures",
+        help="Take out of the teacher, in each situation, the options that ended --labels' exploratory episodes "
+             "in failure there (the env's word, not a teacher's; with --teacher uniform/oracle too).")] = None,
     anneal_steps: Annotated[int | None, typer.Option(
         help="Env steps over which lambda decays to 0 (default: a tenth of --total-steps).")] = None,
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
@@ -464,7 +471,7 @@ def train(
         except (OSError, tomllib.TOMLDecodeError) as e:
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
-             "teacher_temperature": teacher_temperature,
+             "teacher_temperature": teacher_temperature, "avoid_failures": avoid_failures,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,

@@ -27,6 +27,7 @@ class TrainConfig:
     teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
     teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
     teacher_temperature: float = 1.0  # the teacher's option probabilities ** (1/T), renormalised; <1 sharpens [O]
+    avoid_failures: bool = False      # drop options that ended --labels' exploratory episodes in failure there [O]
     anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
     total_steps: int = 500_000        # env steps [O]
     num_envs: int = 16                # [P]
@@ -132,7 +133,7 @@ ADV_NORMS = ("batch", "return", "off")
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).
 _ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True,
-                                "fused_input": False}
+                                "fused_input": False, "avoid_failures": False}
 
 
 def check(config: TrainConfig) -> None:
@@ -161,6 +162,9 @@ def check(config: TrainConfig) -> None:
         raise UserError("--jump-start needs a teacher to act: give --labels or --teacher, and --teacher-coef > 0.")
     if not config.teacher_temperature > 0:
         raise UserError("--teacher-temperature must be > 0 (1: the teacher as labelled; below 1 sharpens it).")
+    if config.avoid_failures and config.labels is None:
+        raise UserError("--avoid-failures learns which options fail from a dataset's exploratory episodes: give "
+                        "--labels DATA (with --teacher uniform or oracle too, the dataset is read for that alone).")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

@@ -14,6 +14,9 @@ its action). Sources:
 
 With a temperature T != 1 every source's p_k becomes p_k^(1/T), renormalised (T < 1 sharpens the
 teacher, T > 1 softens it; argmax and zeros unchanged): the stored labels stay as the LLM gave them.
+With ``vetoes`` (``train --avoid-failures``: the options that ended the exploratory episodes in failure
+in a situation, ``pipeline.outcomes``) those options get p_k = 0 there first and the rest is
+renormalised; a distribution with nothing else left is kept as it was.
 """
 
 from __future__ import annotations
@@ -59,7 +62,8 @@ def parse_teacher(kind: str) -> tuple[str, float]:
 class TeacherPolicy:
     def __init__(self, kind: str,
                  table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None,
-                 text_version: int = 1, temperature: float = 1.0) -> None:
+                 text_version: int = 1, temperature: float = 1.0,
+                 vetoes: Mapping[tuple[str, int], frozenset[str]] | None = None) -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
         #: the chooser the trackers must run for this teacher: "full", "local" or None
@@ -72,19 +76,22 @@ class TeacherPolicy:
         if self.source == "labels" and table is None:
             raise UserError("--teacher labels needs --labels DATA (a labelled dataset).")
         self.table = table or {}
+        #: (context_id, agent) -> options taken out of the teacher's distribution there (--avoid-failures)
+        self.vetoes = vetoes or {}
         self._coded: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
+        veto = self.vetoes.get((tracker.context_id, a), frozenset())
         if self.source == "labels":
             found = self.table.get((tracker.context_id, a))
-            return None if found is None else (found[0], sharpen(found[1], self.temperature))
+            return None if found is None else (found[0], sharpen(avoid(*found, veto), self.temperature))
         options = tracker.options[a]
         uniform = [1.0 / len(options)] * len(options)
         if self.source == "uniform":
-            return options, uniform
+            return options, avoid(options, uniform, veto)
         chosen = tracker.oracle[a]
         probs = [(1.0 - self.p) * u + (self.p if o == chosen else 0.0) for o, u in zip(options, uniform, strict=True)]
-        return options, sharpen(probs, self.temperature)
+        return options, sharpen(avoid(options, probs, veto), self.temperature)
 
     def distribution(self, tracker: SituationTracker, a: int) -> np.ndarray | None:
         """pi_T(.|s) over the primitive actions for agent ``a``, or None without a teacher here."""
@@ -101,6 +108,8 @@ class TeacherPolicy:
             key = tracker.options[a]
         else:
             key = (tracker.options[a], tracker.oracle[a])
+        if self.source != "labels" and (tracker.context_id, a) in self.vetoes:
+            key = (*key, self.vetoes[(tracker.context_id, a)])
         if key in self._coded:
             return self._coded[key]
         found = self.option_probs(tracker, a)
@@ -114,6 +123,15 @@ class TeacherPolicy:
         if coded is not None or self.source != "labels":  # a missing label may be refreshed later
             self._coded[key] = coded
         return coded
+
+
+def avoid(options: Sequence[str], probs: Sequence[float], veto: frozenset[str]) -> Sequence[float]:
+    """``probs`` with the options in ``veto`` at 0, renormalised; as they were if nothing else is left."""
+    if not veto:
+        return probs
+    kept = [0.0 if o in veto else p for o, p in zip(options, probs, strict=True)]
+    total = sum(kept)
+    return [p / total for p in kept] if total > 0 else probs
 
 
 def sharpen(probs: Sequence[float], temperature: float) -> Sequence[float]:

@@ -55,6 +55,7 @@ from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
+from llm4marl.pipeline.outcomes import failing_options
 from llm4marl.pipeline.situation import SituationTracker
 
 __all__ = ["TrainConfig", "Trainer", "TrainingDiverged", "train"]
@@ -68,7 +69,7 @@ class TrainingDiverged(UserError):
 
 def with_dataset_env(config: TrainConfig) -> TrainConfig:
     """``config`` with the env kwargs of its labelled dataset filled in (and checked)."""
-    if config.labels is None or config.teacher_kind != "labels":
+    if config.labels is None or (config.teacher_kind != "labels" and not config.avoid_failures):
         return config
     kwargs = env_of_dataset(Dataset.open(config.labels), config.env, config.env_kwargs)
     return replace(config, env_kwargs=kwargs)
@@ -88,7 +89,12 @@ class Trainer:
         if kind == "labels" and config.labels is not None:
             table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
             text_version = Dataset.open(config.labels).text_version
-        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature)
+        vetoes = None
+        if config.avoid_failures and kind is not None and config.teacher_coef > 0:
+            dataset = Dataset.open(config.labels)  # its env and kwargs are this run's (with_dataset_env)
+            vetoes = failing_options(dataset)
+            text_version = dataset.text_version
+        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature, vetoes)
                         if kind is not None and config.teacher_coef > 0 else None)
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:

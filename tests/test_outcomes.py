@@ -1,0 +1,75 @@
+"""Which options the exploratory episodes show to fail (pipeline.outcomes) and the teacher without
+them (train --avoid-failures)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import duckdb
+import pytest
+from typer.testing import CliRunner
+
+from llm4marl.cli import app
+from llm4marl.datasets.store import Dataset
+from llm4marl.distill.teacher import TeacherPolicy, avoid
+from llm4marl.distill.train import TrainConfig, Trainer
+from llm4marl.envs import make
+from llm4marl.pipeline.outcomes import failing_options
+from llm4marl.pipeline.situation import SituationTracker
+
+
+def _texts(ds: Dataset) -> dict[tuple[str, int], str]:
+    return dict(((c, a), t) for c, a, t in duckdb.sql(
+        f"select context_id, agent, any_value(text) from read_parquet({ds.sql_glob('observations')}) "
+        "group by all").fetchall())
+
+
+def test_on_redbluedoors_only_opening_the_blue_door_too_early_fails(small_dataset: Path):
+    """The one way to fail RedBlueDoors is to open the blue door before the red one: it is the only
+    option found, only where the agent has not seen the red door open, and the agent standing by
+    when the other opened it is not blamed (its options would be found too)."""
+    ds = Dataset.open(small_dataset)
+    failed = duckdb.sql(f"""select count(distinct episode) from read_parquet({ds.sql_glob('observations')})
+                            where terminated and reward <= 0""").fetchall()[0][0]
+    assert failed >= 2  # the fixture's skills episodes fail often enough to learn from
+    found = failing_options(ds)
+    texts = _texts(ds)
+    assert found and {o for v in found.values() for o in v} == {"open blue door"}
+    assert all("open red door" not in texts[key] for key in found)
+    assert failing_options(ds, min_share=1.0).keys() <= found.keys()  # stricter: a subset
+
+
+def test_avoid_takes_options_out_and_keeps_a_distribution_with_nothing_else():
+    assert avoid(("a", "b", "c"), [0.5, 0.3, 0.2], frozenset({"a"})) == pytest.approx([0.0, 0.6, 0.4])
+    assert avoid(("a", "b"), [1.0, 0.0], frozenset({"a"})) == [1.0, 0.0]
+    assert avoid(("a", "b"), [0.5, 0.5], frozenset()) == [0.5, 0.5]
+
+
+def test_teachers_leave_out_the_vetoed_options():
+    env = make("RedBlueDoors-6x6")
+    tracker = SituationTracker(env, oracle="full")
+    tracker.reset(env.reset(seed=0)[0])
+    key = (tracker.context_id, 0)
+    options = tracker.options[0]
+    veto = {key: frozenset({options[-1]})}
+    for kind in ("uniform", "oracle:0.5"):
+        _, plain = TeacherPolicy(kind).option_probs(tracker, 0)
+        _, kept = TeacherPolicy(kind, vetoes=veto).option_probs(tracker, 0)
+        assert plain[-1] > 0 and kept[-1] == 0 and sum(kept) == pytest.approx(1.0)
+    table = {key: (options, [1.0 / len(options)] * len(options))}
+    _, kept = TeacherPolicy("labels", table, vetoes=veto, temperature=0.5).option_probs(tracker, 0)
+    assert kept[-1] == 0 and kept[0] == pytest.approx(1.0 / (len(options) - 1))
+    dist = TeacherPolicy("uniform", vetoes=veto).distribution(tracker, 0)
+    assert dist is not None and dist.sum() == pytest.approx(1.0)
+
+
+def test_train_avoids_failures_with_a_control_teacher_and_refuses_without_data(small_dataset: Path, tmp_path: Path):
+    cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "u", teacher="uniform", labels=small_dataset,
+                      avoid_failures=True, total_steps=256, num_envs=2, rollout_steps=64, epochs=1)
+    trainer = Trainer(cfg)
+    assert trainer.teacher is not None and trainer.teacher.vetoes == failing_options(Dataset.open(small_dataset))
+    assert trainer.iteration()["env_steps"] == 128
+    r = CliRunner().invoke(app, ["train", "--env", "RedBlueDoors-6x6", "--teacher", "uniform", "--avoid-failures",
+                                 "--out", str(tmp_path / "x"), "--total-steps", "256"])
+    assert r.exit_code != 0 and "--avoid-failures" in r.output and "--labels DATA" in r.output
+    assert not (tmp_path / "x").exists()
