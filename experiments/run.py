@@ -126,8 +126,10 @@ def alone_eval(env: str, entry: dict[str, Any], data: str | None, teacher_id: st
             results = evaluate_oracle(env, episodes)
         else:
             kind = entry["teacher"]
-            results = evaluate_teacher(env, Path(data) if kind == "labels" else None, kind, episodes,
-                                       teacher_id=teacher_id)
+            results = evaluate_teacher(env, Path(data) if kind == "labels" or entry.get("avoid_failures") else None,
+                                       kind, episodes, teacher_id=teacher_id,
+                                       avoid_failures=entry.get("avoid_failures", False),
+                                       temperature=entry.get("teacher_temperature", 1.0))
         results = [replace(r, label=entry["label"]) for r in results]
         save_results(path / EVAL_FILE, results, {"entry": entry})
     return out, 0.0, time.perf_counter() - t
@@ -140,11 +142,11 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     ``[quality] chooser``: "full" (default) or "local" (``--teacher oracle-local``'s); the controls of
     the other chooser are left out (their agreement with this one is not known). Labels are measured
     as the student reads them: without the options ``avoid_failures`` takes out, then sharpened by the
-    method's ``teacher_temperature``."""
+    method's ``teacher_temperature`` where its ``sharpen_where`` says (``distill.teacher.reshape``)."""
     import duckdb
 
     from llm4marl.datasets.store import Dataset
-    from llm4marl.distill.teacher import avoid, parse_teacher, sharpen
+    from llm4marl.distill.teacher import AUTO_TEMPERATURE, avoid, parse_teacher, reshape
     from llm4marl.pipeline.label import teacher_distributions
     from llm4marl.pipeline.outcomes import failing_options
     from llm4marl.pipeline.quality import local_targets, step_agreement
@@ -155,19 +157,29 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
     rows = f"read_parquet({ds.sql_glob('observations')})"
     inv_k = duckdb.sql(f"select avg(1.0 / len(options)) from {rows}").fetchall()[0][0]  # uniform's expected top-1
     train = exp.get("train", {})
-    vetoes = failing_options(ds) if any(m.get("avoid_failures", train.get("avoid_failures", False))
-                                        for m in exp.get("method", [])) else {}
+    def setting(m: dict[str, Any], name: str) -> Any:
+        return m.get(name, train.get(name))
+
+    def avoids(m: dict[str, Any]) -> bool:  # TrainConfig's default: on for the LLM's labels, off for the controls
+        on = setting(m, "avoid_failures")
+        return m.get("teacher") == "labels" if on is None else on
+
+    methods = [*exp.get("method", []), *exp.get("alone", [])]
+    vetoes = failing_options(ds) if any(avoids(m) for m in methods) else {}
     out = {}
-    for m in [*exp.get("method", []), *exp.get("alone", [])]:
+    for m in methods:
         kind = m.get("teacher")
         if kind is None or m.get("teacher_coef", 1.0) == 0:
             continue
-        veto = vetoes if m.get("avoid_failures", train.get("avoid_failures", False)) else {}
+        veto = vetoes if avoids(m) else {}
         if kind == "labels":
             if teacher_id is None:
                 continue
-            temperature = m.get("teacher_temperature", train.get("teacher_temperature", 1.0))
-            labels = {k: (o, sharpen(avoid(o, p, veto.get(k, frozenset())), temperature))
+            temperature = setting(m, "teacher_temperature")
+            if temperature is None:  # TrainConfig's default (distill.teacher.taught_as)
+                temperature = AUTO_TEMPERATURE if veto else 1.0
+            where = setting(m, "sharpen_where") or "everywhere"
+            labels = {k: (o, reshape(o, p, veto.get(k, frozenset()), temperature, where, bool(veto)))
                       for k, (o, p) in teacher_distributions(ds, teacher_id, m.get("aggregate")).items()}
             a = step_agreement(labels, ds, targets)
             out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p,
@@ -281,6 +293,10 @@ def settings_differ(cfg: Any) -> str | None:
         from llm4marl.distill.actors import default_actor
 
         cfg = replace(cfg, actor=default_actor(cfg.n_agents))
+    if cfg.teacher_temperature is None:  # likewise (it depends on what --avoid-failures finds in the data)
+        from llm4marl.distill.train import with_dataset_env, with_teacher_settings
+
+        cfg = with_teacher_settings(with_dataset_env(cfg))[0]
     saved, wanted = TrainConfig.from_json(raw).to_json(), cfg.to_json()
     ignored = {"out", "total_steps", "env_kwargs"} | ({"threads"} if "threads" not in raw else set())
     differ = sorted(k for k in wanted if k not in ignored and saved[k] != wanted[k])

@@ -364,10 +364,11 @@ def sql(
 
   llm4marl train --env RedBlueDoors-6x6 --out runs/mappo                       (plain MAPPO, lambda = 0)
 
-  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --out runs/llm       (distilled from the LLM labels)
+  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --out runs/llm       (distilled from the LLM labels, less
+                                       the options its exploratory episodes show to fail, sharpened where any do)
 
-  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --avoid-failures --teacher-temperature 0.25 --out runs/llm-af
-                                       (the LLM without the options its exploratory episodes show to fail, sharpened)
+  llm4marl train --env RedBlueDoors-6x6 --labels data/rbd --no-avoid-failures --teacher-temperature 1 --out runs/raw
+                                       (the LLM's labels exactly as they are stored)
 
   llm4marl train --env RedBlueDoors-6x6 --teacher uniform --out runs/uniform   (control: the skills alone)
 
@@ -395,11 +396,17 @@ def train(
     teacher_coef: Annotated[float | None, typer.Option(help="lambda_0 of the KL term; 0 = plain MAPPO.")] = None,
     teacher_temperature: Annotated[float | None, typer.Option(
         help="Raise the teacher's option probabilities to 1/T and renormalise: below 1 sharpens an unsure "
-             "teacher (default 1: as labelled).")] = None,
+             "teacher, 1 keeps it as labelled (default: 0.25 in an env where --avoid-failures took an option "
+             "out, else 1).")] = None,
     avoid_failures: Annotated[bool | None, typer.Option(
         "--avoid-failures/--no-avoid-failures",
         help="Take out of the teacher, in each situation, the options that ended --labels' exploratory episodes "
-             "in failure there (the env's word, not a teacher's; with --teacher uniform/oracle too).")] = None,
+             "in failure there (the env's word, not a teacher's; default: on for the LLM's labels, off for "
+             "--teacher uniform/oracle, where it can be turned on).")] = None,
+    sharpen_where: Annotated[str | None, typer.Option(
+        help="Where --teacher-temperature acts: everywhere (default) | failing-envs (all of the env if "
+             "--avoid-failures took anything out of it, else nowhere) | failing-situations (only where it "
+             "took something out).")] = None,
     anneal_steps: Annotated[int | None, typer.Option(
         help="Env steps over which lambda decays to 0 (default: a tenth of --total-steps).")] = None,
     total_steps: Annotated[int | None, typer.Option(help="Env steps in all.")] = None,
@@ -472,6 +479,7 @@ def train(
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
              "teacher_temperature": teacher_temperature, "avoid_failures": avoid_failures,
+             "sharpen_where": sharpen_where,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,
@@ -532,6 +540,9 @@ def train(
 
   llm4marl eval --teacher data/rbd --out runs/teacher        (the LLM teacher alone, acting with pi_T)
 
+  llm4marl eval --teacher data/rbd --avoid-failures --out runs/teacher-af   (less the options that fail, sharpened
+                                                                           as train does by default)
+
   llm4marl eval --env RedBlueDoors-6x6 --teacher uniform --out runs/uniform-alone
 
   llm4marl eval --env RedBlueDoors-6x6 --oracle --out runs/oracle-alone   (the scripted chooser of stage one)
@@ -552,6 +563,12 @@ def evaluate(
     env_arg: Annotated[list[str] | None, typer.Option(
         "--env-arg", help="--teacher, --oracle: env keyword argument KEY=VALUE (default with --teacher DATA: "
         "the dataset's).")] = None,
+    avoid_failures: Annotated[bool, typer.Option(
+        help="--teacher DATA: without the options DATA's exploratory episodes show to fail (as train does by "
+             "default; default here: the teacher as labelled).")] = False,
+    teacher_temperature: Annotated[float | None, typer.Option(
+        help="--teacher: its option probabilities ** (1/T) (default 1; with --avoid-failures as train "
+             "resolves it: 0.25 where an option was taken out, else 1).")] = None,
 ) -> None:
     """Evaluate a trained policy, the teacher alone, or the scripted chooser on fixed seeds.
 
@@ -576,14 +593,19 @@ def evaluate(
             from llm4marl.datasets.store import Dataset
 
             env_id = Dataset.open(Path(teacher)).manifest["env"]["id"]
+            temperature = teacher_temperature if teacher_temperature is not None or avoid_failures else 1.0
             results = ev.evaluate_teacher(env or env_id, Path(teacher), "labels", episodes, seed, teacher_id,
-                                          **env_kwargs)
+                                          avoid_failures=avoid_failures, temperature=temperature, **env_kwargs)
             meta = {"teacher": teacher}
         elif env is None:
             raise UserError(f"{teacher!r} is not a dataset directory; a control (uniform, oracle[-local][:P]) and "
                             f"--oracle need --env." if teacher else "--oracle needs --env.")
         elif teacher is not None:
-            results = ev.evaluate_teacher(env, None, teacher, episodes, seed, **env_kwargs)
+            if avoid_failures:
+                raise UserError("--avoid-failures reads a dataset's exploratory episodes: it goes with --teacher DATA.")
+            results = ev.evaluate_teacher(env, None, teacher, episodes, seed,
+                                          temperature=1.0 if teacher_temperature is None else teacher_temperature,
+                                          **env_kwargs)
             meta = {"teacher": teacher}
         else:
             results = ev.evaluate_oracle(env, episodes, seed, **env_kwargs)

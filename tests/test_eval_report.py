@@ -59,6 +59,13 @@ def test_teacher_alone_with_real_labels_and_the_controls(labelled):
     assert oracle.success_rate == 1.0  # the chooser's option with P = 1, run greedily, is the chooser
     with pytest.raises(UserError, match="needs the labelled dataset"):
         evaluate_teacher("RedBlueDoors-6x6", None, "labels", episodes=1)
+    assert greedy.extra["avoid_failures"] == 0 and greedy.extra["teacher_temperature"] == 1.0  # as labelled
+    (filtered,) = evaluate_teacher("RedBlueDoors-6x6", labelled, "labels", episodes=1, modes=("greedy",),
+                                   avoid_failures=True, temperature=None)
+    # the chooser's episodes fail nowhere: nothing taken out, so train's default temperature there is 1
+    assert filtered.extra["avoid_failures"] == 1 and filtered.extra["teacher_temperature"] == 1.0
+    with pytest.raises(UserError, match="--teacher DATA"):
+        evaluate_teacher("RedBlueDoors-6x6", None, "uniform", episodes=1, avoid_failures=True)
 
 
 def test_report_renders_a_table_and_a_png(runs, tmp_path: Path):

@@ -3,6 +3,7 @@ them (train --avoid-failures)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import duckdb
@@ -11,9 +12,11 @@ from typer.testing import CliRunner
 
 from llm4marl.cli import app
 from llm4marl.datasets.store import Dataset
-from llm4marl.distill.teacher import TeacherPolicy, avoid
-from llm4marl.distill.train import TrainConfig, Trainer
+from llm4marl.distill.config import check
+from llm4marl.distill.teacher import AUTO_TEMPERATURE, TeacherPolicy, avoid, sharpen
+from llm4marl.distill.train import TrainConfig, Trainer, with_teacher_settings
 from llm4marl.envs import make
+from llm4marl.errors import UserError
 from llm4marl.pipeline.outcomes import failing_options
 from llm4marl.pipeline.situation import SituationTracker
 
@@ -63,6 +66,33 @@ def test_teachers_leave_out_the_vetoed_options():
     assert dist is not None and dist.sum() == pytest.approx(1.0)
 
 
+def test_sharpen_where_keeps_the_temperature_to_the_envs_or_situations_where_something_failed():
+    env = make("RedBlueDoors-6x6")
+    tracker = SituationTracker(env, oracle="full")
+    tracker.reset(env.reset(seed=0)[0])
+    here, elsewhere = (tracker.context_id, 0), ("another situation", 0)
+    options = tracker.options[0]
+    probs = [0.4] + [0.6 / (len(options) - 1)] * (len(options) - 1)
+    table = {here: (options, probs)}
+    sharp = sharpen(probs, 0.25)
+    vetoed_sharp = sharpen(avoid(options, probs, frozenset({options[-1]})), 0.25)
+
+    def taught(where: str, vetoes: dict) -> list[float]:
+        return list(TeacherPolicy("labels", table, temperature=0.25, vetoes=vetoes,
+                                  sharpen_where=where).option_probs(tracker, 0)[1])
+
+    veto_here, veto_elsewhere = {here: frozenset({options[-1]})}, {elsewhere: frozenset({options[-1]})}
+    assert taught("everywhere", {}) == pytest.approx(sharp)
+    assert taught("failing-envs", {}) == pytest.approx(probs)           # nothing failed in this env: as labelled
+    assert taught("failing-envs", veto_elsewhere) == pytest.approx(sharp)
+    assert taught("failing-situations", veto_elsewhere) == pytest.approx(probs)
+    assert taught("failing-situations", veto_here) == pytest.approx(vetoed_sharp)
+    with pytest.raises(UserError, match="--sharpen-where"):
+        TeacherPolicy("uniform", sharpen_where="somewhere")
+    with pytest.raises(UserError, match="add --avoid-failures"):
+        check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), teacher="uniform", sharpen_where="failing-envs"))
+
+
 def test_train_avoids_failures_with_a_control_teacher_and_refuses_without_data(small_dataset: Path, tmp_path: Path):
     cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "u", teacher="uniform", labels=small_dataset,
                       avoid_failures=True, total_steps=256, num_envs=2, rollout_steps=64, epochs=1)
@@ -73,3 +103,35 @@ def test_train_avoids_failures_with_a_control_teacher_and_refuses_without_data(s
                                  "--out", str(tmp_path / "x"), "--total-steps", "256"])
     assert r.exit_code != 0 and "--avoid-failures" in r.output and "--labels DATA" in r.output
     assert not (tmp_path / "x").exists()
+
+
+def test_by_default_the_llm_is_filtered_and_sharpened_only_where_the_data_shows_failures(
+        small_dataset: Path, labelled: Path, tmp_path: Path):
+    """Defaults: --avoid-failures on for the LLM's labels, off for the controls; the temperature 0.25 in an
+    env whose exploratory episodes show options that fail (small_dataset: skills episodes, some open the blue
+    door first), 1 where none do (labelled: the chooser's episodes), and as given when given."""
+    def resolved(**kw: object) -> TrainConfig:
+        return with_teacher_settings(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "r", **kw))[0]
+
+    failing = resolved(labels=small_dataset)
+    assert failing.avoid_failures and failing.teacher_temperature == AUTO_TEMPERATURE == 0.25
+    clean = resolved(labels=labelled)
+    assert clean.avoid_failures and clean.teacher_temperature == 1.0
+    control = resolved(labels=small_dataset, teacher="uniform")
+    assert not control.avoid_failures and control.teacher_temperature == 1.0
+    assert not resolved(labels=small_dataset, teacher_coef=0.0).avoid_failures  # plain MAPPO
+    assert resolved(labels=small_dataset, teacher_temperature=0.5).teacher_temperature == 0.5
+    assert not resolved(labels=small_dataset, avoid_failures=False).avoid_failures
+    assert resolved(labels=small_dataset, avoid_failures=False).teacher_temperature == 1.0
+    trainer = Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "t", labels=labelled, total_steps=256,
+                                  num_envs=2, rollout_steps=64, epochs=1, refresh=False))
+    assert trainer.config.avoid_failures and trainer.config.teacher_temperature == 1.0  # what config.json records
+    assert trainer.teacher is not None and trainer.teacher.temperature == 1.0 and trainer.teacher.vetoes == {}
+    row = trainer.iteration()  # each Trainer seeds torch's global generator: one after the other
+    raw = Trainer(replace(trainer.config, out=tmp_path / "raw", avoid_failures=False)).iteration()
+    assert row.keys() == raw.keys() and row["label_hit_rate"] > 0  # where nothing fails, the default is the
+    differ = [k for k in row if k not in ("sps", "seconds")
+              and not (row[k] == raw[k] or (row[k] != row[k] and raw[k] != raw[k]))]
+    assert differ == [], {k: (row[k], raw[k]) for k in differ}  # labels as they are
+    old = TrainConfig.from_json({"env": "RedBlueDoors-6x6", "out": "x", "labels": str(labelled)})
+    assert not old.avoid_failures and old.teacher_temperature == 1.0  # a run of before 2026-12-21 loads as it ran

@@ -9,7 +9,7 @@ from typing import Any
 
 from llm4marl.distill.actors import ACTORS
 from llm4marl.distill.schedules import SCHEDULES
-from llm4marl.distill.teacher import parse_teacher
+from llm4marl.distill.teacher import SHARPEN_WHERE, parse_teacher
 from llm4marl.envs import resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.teacher import AGGREGATES
@@ -26,8 +26,13 @@ class TrainConfig:
     labels: Path | None = None        # a labelled dataset of the same env (stage two)
     teacher: str | None = None        # labels | uniform | oracle | oracle:P; default: labels with --labels
     teacher_coef: float = 1.0         # lambda_0 [O]: KL and policy loss are both O(1) means
-    teacher_temperature: float = 1.0  # the teacher's option probabilities ** (1/T), renormalised; <1 sharpens [O]
-    avoid_failures: bool = False      # drop options that ended --labels' exploratory episodes in failure there [O]
+    teacher_temperature: float | None = None  # the teacher's option probabilities ** (1/T), renormalised; <1
+    #                                   sharpens; None: 0.25 (AUTO_TEMPERATURE) where avoid_failures took an option
+    #                                   out of the env's data, else 1 (resolved by Trainer, recorded) [S]
+    avoid_failures: bool | None = None  # drop options that ended --labels' exploratory episodes in failure there;
+    #                                   None: on for the LLM's labels, off for the controls (uniform, oracle) [S]
+    sharpen_where: str = "everywhere" # where teacher_temperature acts: everywhere | failing-envs (all of an env
+    #                                   where avoid_failures took something out) | failing-situations [O]
     anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
     total_steps: int = 500_000        # env steps [O]
     num_envs: int = 16                # [P]
@@ -85,6 +90,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if isinstance(self.adv_norm, bool):  # a config.json (or TOML) of when it was on / off
             object.__setattr__(self, "adv_norm", "batch" if self.adv_norm else "off")
+        if self.avoid_failures is None:  # resolved, like anneal_steps: config.json says what the run did
+            object.__setattr__(self, "avoid_failures", self.teacher_kind == "labels" and self.labels is not None
+                               and self.teacher_coef > 0)
         if self.anneal_steps is None:  # recorded resolved in config.json, so a resumed run keeps it
             object.__setattr__(self, "anneal_steps", self.total_steps // 10)
         if self.threads is None:
@@ -133,7 +141,8 @@ ADV_NORMS = ("batch", "return", "off")
 #: Settings a config.json written before they existed lacks, with the value such a run had (not today's
 #: default: an old run must load as what it was).
 _ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True,
-                                "fused_input": False, "avoid_failures": False}
+                                "fused_input": False, "avoid_failures": False,
+                                "teacher_temperature": 1.0, "sharpen_where": "everywhere"}
 
 
 def check(config: TrainConfig) -> None:
@@ -160,8 +169,13 @@ def check(config: TrainConfig) -> None:
         raise UserError("--jump-start (steps the teacher acts at each episode's start) must be >= 0; 0 turns it off.")
     if config.jump_start > 0 and (config.teacher_kind is None or config.teacher_coef == 0):
         raise UserError("--jump-start needs a teacher to act: give --labels or --teacher, and --teacher-coef > 0.")
-    if not config.teacher_temperature > 0:
+    if config.teacher_temperature is not None and not config.teacher_temperature > 0:
         raise UserError("--teacher-temperature must be > 0 (1: the teacher as labelled; below 1 sharpens it).")
+    if config.sharpen_where not in SHARPEN_WHERE:
+        raise UserError(f"unknown --sharpen-where {config.sharpen_where!r}; choose {', '.join(SHARPEN_WHERE)}.")
+    if config.sharpen_where != "everywhere" and not config.avoid_failures:
+        raise UserError(f"--sharpen-where {config.sharpen_where} sharpens where --avoid-failures took options out: "
+                        "add --avoid-failures (and --labels DATA).")
     if config.avoid_failures and config.labels is None:
         raise UserError("--avoid-failures learns which options fail from a dataset's exploratory episodes: give "
                         "--labels DATA (with --teacher uniform or oracle too, the dataset is read for that alone).")

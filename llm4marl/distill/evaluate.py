@@ -96,10 +96,13 @@ def evaluate_run(run: Path, episodes: int = 100, seed: int = EVAL_SEED, checkpoi
 
 def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels", episodes: int = 100,
                      seed: int = EVAL_SEED, teacher_id: str | None = None,
-                     modes: tuple[str, ...] = ("greedy", "sampled"), **env_kwargs: Any) -> list[EvalResult]:
-    """The teacher alone: every agent acts with pi_T (``kind`` as in ``train --teacher``)."""
+                     modes: tuple[str, ...] = ("greedy", "sampled"), avoid_failures: bool = False,
+                     temperature: float | None = 1.0, **env_kwargs: Any) -> list[EvalResult]:
+    """The teacher alone: every agent acts with pi_T (``kind`` as in ``train --teacher``); by default as
+    labelled, else without the options ``data``'s exploratory episodes show to fail (``avoid_failures``)
+    and at ``temperature`` (None: as ``train`` resolves it, ``distill.teacher.taught_as``)."""
     from llm4marl.datasets.store import Dataset
-    from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, parse_teacher
+    from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, parse_teacher, taught_as
 
     _check(episodes)
     source, _ = parse_teacher(kind)
@@ -111,14 +114,20 @@ def evaluate_teacher(env_id: str, data: Path | None = None, kind: str = "labels"
         dataset = Dataset.open(data)
         env_kwargs = env_of_dataset(dataset, env_id, env_kwargs)
         table, text_version = load_labels(data, env_id, env_kwargs, teacher_id), dataset.text_version
-    teacher = TeacherPolicy(kind, table, text_version)
+    if avoid_failures and data is None:
+        raise UserError("--avoid-failures learns which options fail from a dataset's exploratory episodes: "
+                        "--teacher DATA.")
+    filtered_by = Dataset.open(data) if avoid_failures and data is not None else None
+    vetoes, temperature = taught_as(filtered_by, temperature)
+    teacher = TeacherPolicy(kind, table, text_version, temperature, vetoes)
     label = "teacher alone" if source == "labels" else f"teacher alone ({kind})"
     results = []
     for mode in modes:
         counts = [0, 0]
         played = play(env_id, teacher_policy(teacher, mode == "greedy", seed, counts), episodes, seed, tracker=True,
                       oracle=teacher.chooser, text_version=text_version, **env_kwargs)
-        extra = {"unlabelled_steps": counts[0] / counts[1] if counts[1] else math.nan}
+        extra = {"unlabelled_steps": counts[0] / counts[1] if counts[1] else math.nan,
+                 "avoid_failures": float(avoid_failures), "teacher_temperature": temperature}
         results.append(_result(label, env_id, mode, episodes, seed, played, extra))
     return results
 

@@ -16,7 +16,9 @@ With a temperature T != 1 every source's p_k becomes p_k^(1/T), renormalised (T 
 teacher, T > 1 softens it; argmax and zeros unchanged): the stored labels stay as the LLM gave them.
 With ``vetoes`` (``train --avoid-failures``: the options that ended the exploratory episodes in failure
 in a situation, ``pipeline.outcomes``) those options get p_k = 0 there first and the rest is
-renormalised; a distribution with nothing else left is kept as it was.
+renormalised; a distribution with nothing else left is kept as it was. ``sharpen_where`` says where the
+temperature acts: ``everywhere``; ``failing-envs``: everywhere if the filter took anything out anywhere,
+else nowhere; ``failing-situations``: only where it took something out.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from llm4marl.datasets.store import Dataset
 from llm4marl.envs import resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.options import VOCABULARY, parse
+from llm4marl.pipeline.outcomes import failing_options
 from llm4marl.pipeline.situation import SituationTracker
 from llm4marl.pipeline.skills import option_codes
 
@@ -41,6 +44,11 @@ CONTROLS = ("uniform", "oracle", "oracle-local")
 CHOOSERS = {"oracle": "full", "oracle-local": "local"}
 #: (context_id, agent) -> (options, probabilities): one teacher's labels
 LabelTable = dict[tuple[str, int], tuple[tuple[str, ...], list[float]]]
+#: the teacher's temperature by default in an env whose exploratory episodes show options that fail, once
+#: they are taken out (docs/results.md, "Where the teacher is sharpened"); elsewhere 1: as labelled
+AUTO_TEMPERATURE = 0.25
+#: where --teacher-temperature acts (``reshape``)
+SHARPEN_WHERE = ("everywhere", "failing-envs", "failing-situations")
 
 
 def parse_teacher(kind: str) -> tuple[str, float]:
@@ -63,7 +71,8 @@ class TeacherPolicy:
     def __init__(self, kind: str,
                  table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None,
                  text_version: int = 1, temperature: float = 1.0,
-                 vetoes: Mapping[tuple[str, int], frozenset[str]] | None = None) -> None:
+                 vetoes: Mapping[tuple[str, int], frozenset[str]] | None = None,
+                 sharpen_where: str = "everywhere") -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
         #: the chooser the trackers must run for this teacher: "full", "local" or None
@@ -78,20 +87,26 @@ class TeacherPolicy:
         self.table = table or {}
         #: (context_id, agent) -> options taken out of the teacher's distribution there (--avoid-failures)
         self.vetoes = vetoes or {}
+        if sharpen_where not in SHARPEN_WHERE:
+            raise UserError(f"unknown --sharpen-where {sharpen_where!r}; choose {', '.join(SHARPEN_WHERE)}.")
+        self.sharpen_where = sharpen_where
         self._coded: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
         veto = self.vetoes.get((tracker.context_id, a), frozenset())
         if self.source == "labels":
             found = self.table.get((tracker.context_id, a))
-            return None if found is None else (found[0], sharpen(avoid(*found, veto), self.temperature))
+            return None if found is None else (found[0], self._reshape(*found, veto))
         options = tracker.options[a]
         uniform = [1.0 / len(options)] * len(options)
         if self.source == "uniform":
             return options, avoid(options, uniform, veto)
         chosen = tracker.oracle[a]
         probs = [(1.0 - self.p) * u + (self.p if o == chosen else 0.0) for o, u in zip(options, uniform, strict=True)]
-        return options, sharpen(avoid(options, probs, veto), self.temperature)
+        return options, self._reshape(options, probs, veto)
+
+    def _reshape(self, options: Sequence[str], probs: Sequence[float], veto: frozenset[str]) -> Sequence[float]:
+        return reshape(options, probs, veto, self.temperature, self.sharpen_where, bool(self.vetoes))
 
     def distribution(self, tracker: SituationTracker, a: int) -> np.ndarray | None:
         """pi_T(.|s) over the primitive actions for agent ``a``, or None without a teacher here."""
@@ -125,6 +140,17 @@ class TeacherPolicy:
         return coded
 
 
+def taught_as(filtered_by: Dataset | None, temperature: float | None
+              ) -> tuple[dict[tuple[str, int], frozenset[str]] | None, float]:
+    """The vetoes (``--avoid-failures``: the options ``filtered_by``'s exploratory episodes show to fail;
+    None without a dataset to filter by) and the temperature (None: AUTO_TEMPERATURE if anything was
+    taken out, else 1) of a teacher."""
+    vetoes = None if filtered_by is None else failing_options(filtered_by)
+    if temperature is None:
+        temperature = AUTO_TEMPERATURE if vetoes else 1.0
+    return vetoes, temperature
+
+
 def avoid(options: Sequence[str], probs: Sequence[float], veto: frozenset[str]) -> Sequence[float]:
     """``probs`` with the options in ``veto`` at 0, renormalised; as they were if nothing else is left."""
     if not veto:
@@ -132,6 +158,16 @@ def avoid(options: Sequence[str], probs: Sequence[float], veto: frozenset[str]) 
     kept = [0.0 if o in veto else p for o, p in zip(options, probs, strict=True)]
     total = sum(kept)
     return [p / total for p in kept] if total > 0 else probs
+
+
+def reshape(options: Sequence[str], probs: Sequence[float], veto: frozenset[str], temperature: float,
+            where: str = "everywhere", env_fails: bool = False) -> Sequence[float]:
+    """What the student is taught from a source's ``probs``: without ``veto``, then sharpened where
+    ``where`` says (``env_fails``: the filter took something out somewhere in this env's data)."""
+    probs = avoid(options, probs, veto)
+    if where == "everywhere" or (where == "failing-envs" and env_fails) or (where == "failing-situations" and veto):
+        probs = sharpen(probs, temperature)
+    return probs
 
 
 def sharpen(probs: Sequence[float], temperature: float) -> Sequence[float]:

@@ -51,11 +51,10 @@ from llm4marl.distill.losses import (
 from llm4marl.distill.networks import N_ACTIONS, Critic, CriticInput, fuse
 from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
-from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels
+from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, taught_as
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
-from llm4marl.pipeline.outcomes import failing_options
 from llm4marl.pipeline.situation import SituationTracker
 
 __all__ = ["TrainConfig", "Trainer", "TrainingDiverged", "train"]
@@ -75,6 +74,15 @@ def with_dataset_env(config: TrainConfig) -> TrainConfig:
     return replace(config, env_kwargs=kwargs)
 
 
+def with_teacher_settings(config: TrainConfig) -> tuple[TrainConfig, dict[tuple[str, int], frozenset[str]] | None]:
+    """``config`` with ``teacher_temperature`` resolved (None: AUTO_TEMPERATURE where ``avoid_failures``
+    takes an option out of the env's data, else 1), and the vetoes the teacher leaves out (None: no filter)."""
+    taught = config.avoid_failures and config.teacher_kind is not None and config.teacher_coef > 0
+    # the dataset's env and kwargs are this run's (with_dataset_env)
+    vetoes, temperature = taught_as(Dataset.open(config.labels) if taught else None, config.teacher_temperature)
+    return replace(config, teacher_temperature=temperature), vetoes
+
+
 class Trainer:
     """Holds everything that evolves; :meth:`iteration` is one collect-then-update step."""
 
@@ -89,12 +97,12 @@ class Trainer:
         if kind == "labels" and config.labels is not None:
             table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
             text_version = Dataset.open(config.labels).text_version
-        vetoes = None
-        if config.avoid_failures and kind is not None and config.teacher_coef > 0:
-            dataset = Dataset.open(config.labels)  # its env and kwargs are this run's (with_dataset_env)
-            vetoes = failing_options(dataset)
-            text_version = dataset.text_version
-        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature, vetoes)
+        config, vetoes = with_teacher_settings(config)
+        if vetoes is not None:
+            text_version = Dataset.open(config.labels).text_version
+        self.config = config
+        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature, vetoes,
+                                      config.sharpen_where)
                         if kind is not None and config.teacher_coef > 0 else None)
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
