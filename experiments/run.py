@@ -129,7 +129,9 @@ def alone_eval(env: str, entry: dict[str, Any], data: str | None, teacher_id: st
             results = evaluate_teacher(env, Path(data) if kind == "labels" or entry.get("avoid_failures") else None,
                                        kind, episodes, teacher_id=teacher_id,
                                        avoid_failures=entry.get("avoid_failures", False),
-                                       temperature=entry.get("teacher_temperature", 1.0))
+                                       # filtered and no temperature: as ``train`` resolves it (the CLI's rule)
+                                       temperature=entry.get("teacher_temperature",
+                                                             None if entry.get("avoid_failures") else 1.0))
         results = [replace(r, label=entry["label"]) for r in results]
         save_results(path / EVAL_FILE, results, {"entry": entry})
     return out, 0.0, time.perf_counter() - t
