@@ -205,7 +205,7 @@ def test_tiny_training_run_from_real_labels(store, tmp_path: Path):
         assert (tmp_path / "run" / name).exists()
 
 
-def test_a_student_of_the_local_chooser(tmp_path: Path):
+def test_a_student_of_the_local_chooser(tmp_path: Path, monkeypatch):
     config = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "run", teacher="oracle-local", total_steps=2 * 32 * 2,
                          **TINY)
     trainer = Trainer(config)
@@ -213,6 +213,9 @@ def test_a_student_of_the_local_chooser(tmp_path: Path):
     metrics = train(config).metrics
     assert metrics[0]["label_hit_rate"] == 1.0 and metrics[0]["kl_to_teacher"] > 0  # a teacher at every step
     assert json.loads((tmp_path / "run" / "config.json").read_text())["teacher"] == "oracle-local"
+    from llm4marl.pipeline import oracle
+
+    monkeypatch.delitem(oracle._LOCAL_CHOOSERS, "blockedunlockpickup")  # as a family of a user's own would be
     with pytest.raises(UserError, match="no local chooser for the 'blockedunlockpickup' envs"):
         train(TrainConfig(env="BlockedUnlockPickup", out=tmp_path / "bup", teacher="oracle-local", **TINY))
     assert not (tmp_path / "bup").exists()  # refused before anything was written

@@ -7,9 +7,14 @@ import pytest
 from multigrid.core.constants import Color, State
 
 from llm4marl.envs import env_ids
-from llm4marl.envs.memory import BALL, DOOR, EMPTY, KEY, LAVA, WALL
+from llm4marl.envs.memory import BALL, BOX, DOOR, EMPTY, KEY, LAVA, WALL
+from llm4marl.pipeline import oracle
 from llm4marl.pipeline.options import VOCABULARY, admissible, parse
-from llm4marl.pipeline.oracle import choose_lockedhallway_local, choose_redbluedoors_local
+from llm4marl.pipeline.oracle import (
+    choose_blockedunlockpickup_local,
+    choose_lockedhallway_local,
+    choose_redbluedoors_local,
+)
 from llm4marl.pipeline.rollout import oracle_episode
 from llm4marl.pipeline.skills import FORWARD, LEFT, NOOP, PICKUP, RIGHT, TOGGLE, skill_action
 
@@ -137,7 +142,9 @@ def test_scripted_chooser_over_100_seeds(env_id):
 
 @pytest.mark.parametrize("env_id,agents", [("RedBlueDoors-6x6", 2), ("RedBlueDoors-6x6", 3),
                                            ("LockedHallway-2Rooms", 2), ("LockedHallway-4Rooms", 2),
-                                           ("LockedHallway-4Rooms", 3), ("SimpleDoorKey", 1), ("LavaDoorKey", 1)])
+                                           ("LockedHallway-4Rooms", 3), ("SimpleDoorKey", 1), ("LavaDoorKey", 1),
+                                           ("BlockedUnlockPickup", 1), ("BlockedUnlockPickup", 2),
+                                           ("BlockedUnlockPickup", 3)])
 def test_the_local_chooser_solves_its_envs(env_id, agents):
     results = [oracle_episode(env_id, seed, chooser="local", agents=agents) for seed in range(30)]
     assert all(r.success for r in results) and all(r.choices_admissible for r in results)
@@ -176,10 +183,40 @@ def test_the_local_chooser_reads_only_what_its_agent_remembers():
     assert choose_redbluedoors_local(0, ((DOOR, red, opened),), None) == "explore"  # blue not seen yet
 
 
-def test_no_local_chooser_is_a_clear_error():
+def test_the_local_blockedunlockpickup_chooser_reads_where_the_ball_lies():
+    purple, yellow, grey = Color.purple.to_index(), Color.yellow.to_index(), Color.grey.to_index()
+    locked, opened = State.locked.to_index(), State.open.to_index()
+    memory = np.zeros((8, 5, 3), dtype=np.uint8)
+    memory[4, 2] = (DOOR, yellow, locked)
+    memory[3, 2] = (BALL, purple, 0)  # in front of the door, the agents' side
+    memory[1, 1] = (KEY, yellow, 0)
+    seen = ((BALL, purple, 0), (DOOR, yellow, locked), (KEY, yellow, 0))
+    # free agents split the tasks by index: the ball first, then the key
+    assert choose_blockedunlockpickup_local(0, seen, None, memory) == "pick up purple ball"
+    assert choose_blockedunlockpickup_local(1, seen, None, memory) == "pick up yellow key"
+    assert choose_blockedunlockpickup_local(2, seen, None, memory) == "pick up purple ball"
+    assert choose_blockedunlockpickup_local(0, seen, (BALL, purple), memory) == "drop purple ball"
+    # a key holder that remembers the door blocked: agent 0 puts the key down, another goes to look
+    assert choose_blockedunlockpickup_local(0, seen, (KEY, yellow), memory) == "drop yellow key"
+    assert choose_blockedunlockpickup_local(1, seen, (KEY, yellow), memory) == "go to purple ball"
+    moved = memory.copy()
+    moved[3, 2], moved[1, 3] = (EMPTY, 0, 0), (BALL, purple, 0)  # the ball lies elsewhere now
+    assert choose_blockedunlockpickup_local(1, seen, (KEY, yellow), moved) == "open yellow door"
+    assert choose_blockedunlockpickup_local(0, seen, None, moved) == "pick up yellow key"
+    unseen_key = ((BALL, purple, 0), (DOOR, yellow, locked))
+    assert choose_blockedunlockpickup_local(1, unseen_key, None, moved) == "explore"
+    moved[4, 2], moved[6, 2] = (DOOR, yellow, opened), (BOX, grey, 0)
+    behind = ((BALL, purple, 0), (BOX, grey, 0), (DOOR, yellow, opened), (KEY, yellow, 0))
+    assert choose_blockedunlockpickup_local(0, behind, None, moved) == "pick up grey box"
+    assert choose_blockedunlockpickup_local(0, behind, (KEY, yellow), moved) == "drop yellow key"
+    assert choose_blockedunlockpickup_local(0, behind, (BOX, grey), moved) == "wait"
+
+
+def test_no_local_chooser_is_a_clear_error(monkeypatch):
     from llm4marl.envs import make
     from llm4marl.errors import UserError
     from llm4marl.pipeline.situation import SituationTracker
 
+    monkeypatch.delitem(oracle._LOCAL_CHOOSERS, "blockedunlockpickup")  # as a family of a user's own would be
     with pytest.raises(UserError, match=r"no local chooser for the 'blockedunlockpickup' envs.*--teacher oracle"):
         SituationTracker(make("BlockedUnlockPickup"), oracle="local")

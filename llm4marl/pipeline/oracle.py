@@ -15,7 +15,10 @@ alone -- the objects of its own map with their last seen state, what it holds, i
 coordinates by index, not by who is nearest: so a student that sees only its own view and memory can
 predict it, which the full-state chooser is not (on RedBlueDoors the full-state chooser tells the
 agent waiting at the blue door to open it the moment the red door opens behind its back). It is
-``choose(agent, objects, held) -> str``; add yours with :func:`register_local_chooser`.
+``choose(agent, objects, held) -> str``, or ``choose(agent, objects, held, memory) -> str`` where it
+also needs where the objects lie (``memory``: the agent's own remembered map, width x height x
+(type, colour, state), ``envs.memory``; register it with ``reads_map=True``); add yours with
+:func:`register_local_chooser`.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ Seen = frozenset[tuple[int, int]]  # (type, colour) of the objects an agent reme
 Held = tuple[int, int] | None
 Chooser = Callable[[MultiGridEnv, Sequence[Seen], Sequence[Held]], list[str]]
 Remembered = Sequence[tuple[int, int, int]]  # (type, colour, last seen state) of an agent's remembered objects
-LocalChooser = Callable[[int, Remembered, Held], str]
+LocalChooser = Callable[..., str]  # (agent, Remembered, Held[, memory map]) -> option
 
 RED, BLUE = Color.red.to_index(), Color.blue.to_index()
 
@@ -239,19 +242,67 @@ def choose_lockedhallway_local(agent: int, objects: Remembered, held: Held) -> s
     return f"pick up {object_name(KEY, wanted[agent % len(wanted)])}" if wanted else EXPLORE
 
 
+def choose_blockedunlockpickup_local(agent: int, objects: Remembered, held: Held, memory: np.ndarray) -> str:
+    """The chooser's order on what the agent remembers: move the ball it last saw in front of the
+    door (the cell left of it, where the world puts it), pick up the key while the door is locked,
+    open it, pick up the box behind it; holding anything else, drop it; holding the box, wait. A key
+    holder that remembers the door blocked goes to look at the ball (agent 0, which moves balls, puts
+    the key down instead). With several agents free ones split the tasks by index (agent i the i-th,
+    mod their number)."""
+    if held is not None and held[0] == BOX:
+        return WAIT
+    doors = [(c, s) for t, c, s in objects if t == DOOR]
+    if not doors:
+        return f"drop {object_name(*held)}" if held is not None and held[0] != KEY else EXPLORE
+    (dcolour, dstate), door = doors[0], (DOOR, doors[0][0])
+    xs, ys = np.nonzero(memory[..., 0] == DOOR)
+    dx, dy = int(xs[0]), int(ys[0])
+    blocking = (int(memory[dx - 1, dy, 1]) if dx > 0 and memory[dx - 1, dy, 0] == BALL else None)
+    if held is not None:
+        if held == (KEY, dcolour) and dstate == LOCKED:
+            if blocking is None:
+                return f"open {object_name(*door)}"
+            # the ball is in the way as last seen: agent 0 puts the key down and moves it (one agent
+            # alone must), any other goes to look (another may have moved it: what it remembers is old)
+            return f"drop {object_name(*held)}" if agent == 0 else f"go to {object_name(BALL, blocking)}"
+        return f"drop {object_name(*held)}"
+    remembered = {(t, c) for t, c, _ in objects}
+    tasks = []
+    if blocking is not None:
+        tasks.append(f"pick up {object_name(BALL, blocking)}")
+    if dstate == LOCKED:
+        key = (KEY, dcolour)
+        tasks.append(f"pick up {object_name(*key)}" if key in remembered else EXPLORE)
+    elif dstate == CLOSED:
+        tasks.append(f"open {object_name(*door)}")
+    else:
+        box = next(((t, c) for t, c in sorted(remembered) if t == BOX), None)
+        tasks.append(EXPLORE if box is None else f"pick up {object_name(*box)}")
+    return tasks[agent % len(tasks)]
+
+
 _LOCAL_CHOOSERS: dict[str, LocalChooser] = {
     "doorkey": choose_doorkey_local,
     "redbluedoors": choose_redbluedoors_local,
     "lockedhallway": choose_lockedhallway_local,
+    "blockedunlockpickup": choose_blockedunlockpickup_local,
 }
+#: the families whose local chooser also reads the agent's remembered map (its fourth argument)
+_READS_MAP: set[str] = {"blockedunlockpickup"}
 
 
 #: the env families that have a local chooser (a view of the registry)
 LOCAL_FAMILIES = _LOCAL_CHOOSERS.keys()
 
 
-def register_local_chooser(family: str, chooser: LocalChooser) -> None:
+def register_local_chooser(family: str, chooser: LocalChooser, reads_map: bool = False) -> None:
+    """``chooser(agent, objects, held)``, or with ``reads_map`` ``chooser(agent, objects, held, memory)``."""
     _LOCAL_CHOOSERS[family] = chooser
+    (_READS_MAP.add if reads_map else _READS_MAP.discard)(family)
+
+
+def local_reads_map(family: str) -> bool:
+    return family in _READS_MAP
 
 
 def local_chooser_for(family: str) -> LocalChooser:

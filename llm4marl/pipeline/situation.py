@@ -16,7 +16,7 @@ from llm4marl.envs.memory import DOOR, EMPTY, KEY, UNSEEN, AgentMemory, seen_obj
 from llm4marl.envs.registry import resolve
 from llm4marl.pipeline import text as textmod
 from llm4marl.pipeline.options import admissible, parse
-from llm4marl.pipeline.oracle import chooser_for, local_chooser_for
+from llm4marl.pipeline.oracle import chooser_for, local_chooser_for, local_reads_map
 from llm4marl.pipeline.skills import option_codes, skill_actions_kernel, skill_mixture
 
 _CARRY = slice(AgentState.CARRYING.start, AgentState.CARRYING.start + 2)
@@ -49,6 +49,7 @@ class SituationTracker:
         family = resolve(env.env_id).family
         self._chooser = chooser_for(family) if oracle in (True, "full") else None
         self._local = local_chooser_for(family) if oracle == "local" else None
+        self._local_reads_map = oracle == "local" and local_reads_map(family)
         self._images = np.zeros((self.n, env.view_size, env.view_size, 3), dtype=np.uint8)
         self._text_cache: dict[tuple, str] = {}
         self._id_cache: dict[tuple[str, ...], str] = {}
@@ -132,7 +133,8 @@ class SituationTracker:
             self._choose()
         elif self._local is not None:
             for a in range(self.n):
-                choice = self._local(a, self.objects[a], self.carrying[a])
+                extra = (self.memory.maps[a],) if self._local_reads_map else ()
+                choice = self._local(a, self.objects[a], self.carrying[a], *extra)
                 self.oracle[a] = choice if choice in self.options[a] else "explore"
 
     def _errand_cells(self, a: int) -> tuple[tuple[int, int, np.ndarray], ...]:
