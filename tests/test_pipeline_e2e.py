@@ -3,6 +3,7 @@ report through the CLI, and the experiments driver."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -145,7 +146,6 @@ oracle = true
 def test_the_quality_axis_reads_labels_as_the_student_does(labelled: Path):
     """A method's teacher_temperature (its own, else [train]'s) sharpens the labels its agreement is
     measured on: top-1 stays, mean P is that of the sharpened distributions."""
-    import importlib.util
 
     from llm4marl.datasets.store import Dataset
     from llm4marl.distill.teacher import sharpen
@@ -168,3 +168,34 @@ def test_the_quality_axis_reads_labels_as_the_student_does(labelled: Path):
         assert got[name]["teacher_p_chooser"] == want.mean_p and got[name]["teacher_top1"] == want.top1
     assert got["T = 0.25"]["teacher_top1"] == got["as labelled"]["teacher_top1"]
     assert got["T = 0.25"]["teacher_p_chooser"] != got["as labelled"]["teacher_p_chooser"]
+
+
+def test_the_summary_takes_plain_at_its_best_and_says_what_is_missing(tmp_path: Path):
+    spec = importlib.util.spec_from_file_location("experiments_summary", ROOT / "experiments" / "summary.py")
+    summary = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(summary)
+
+    def group(label: str, per_seed: list, aulc: float) -> dict:
+        reached = sorted(s for s in per_seed if s is not None)
+        median = reached[len(per_seed) // 2] if len(reached) * 2 > len(per_seed) else None
+        return {"env": "RedBlueDoors-6x6-v1", "label": label, "steps_to_90_per_seed": per_seed, "steps_to_90": median,
+                "normalised_aulc": aulc, "env_steps": 301056.0, "eval_success_greedy": 0.9,
+                "eval_success_sampled": 1.0}
+
+    groups = [group("MAPPO", [283e3, None, None], 0.4),  # its defaults: 1 seed of 3
+              group("MAPPO (15x4 epochs)", [100e3, 120e3, 80e3], 0.8),  # its best
+              group("MAPPO+LLM (1 round)", [30e3, 50e3, 40e3], 0.9),
+              group("MAPPO+uniform-options", [None, None, 200e3], 0.7),
+              {"env": "RedBlueDoors-6x6-v1", "label": "teacher alone"}]  # evaluated alone: not a row
+    (tmp_path / "marl-defaults").mkdir()
+    (tmp_path / "marl-defaults" / "report.json").write_text(json.dumps(groups))
+    cmd = [sys.executable, str(ROOT / "experiments" / "summary.py"), "--results", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    row = next(line for line in out.splitlines() if line.startswith("| RedBlueDoors-6x6-v1 (300k, 3)"))
+    assert "100.0k (MAPPO (15x4 epochs))" in row and "40.0k = **0.40**" in row
+    assert "never (1/3)" in row  # uniform: most seeds never got there, so no median and no ratio
+    assert "table1-defaults: not run yet" in out
+    assert (tmp_path / "summary" / "summary.png").stat().st_size > 0
+    # more seeds to 90 % beats sooner on fewer seeds
+    assert summary.best_plain({g["label"]: g for g in groups[:2]}, ("MAPPO", "MAPPO (15x4 epochs)"))["label"] == (
+        "MAPPO (15x4 epochs)")
