@@ -7,8 +7,9 @@ Reads the reports of the tables run on ``llm4marl train``'s defaults with nothin
 each teacher's median env steps to 90 % training success, as a fraction of plain MAPPO/PPO at its
 best, with normalised AULC and greedy / sampled eval success) and ``summary.png`` (the same, per
 seed). Nothing is trained; a table not run yet is left out with a line saying so. Plain MAPPO/PPO
-"at its best" is whichever of its two settings in the table (its defaults, 5 x 1, and 15 x 4 epochs x
-minibatches) reaches 90 % on more seeds, then sooner: each baseline with its own best settings.
+"at its best" is whichever of its two settings in the table (MAPPO: its defaults, 5 x 1, and 15 x 4
+epochs x minibatches; PPO: 15 x 4 and 5 x 4) reaches 90 % on more seeds, then sooner: each baseline
+with its own best settings.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (column, its row label in each table); a table's rows not named here are not summarised
 COLUMNS = ("plain at its best", "uniform-options", "full-state chooser", "local chooser", "LLM, round 1",
            "LLM + debate")
-PLAIN = {"marl-defaults": ("MAPPO (15x4 epochs)", "MAPPO"), "table1-defaults": ("PPO (15x4 epochs)", "PPO")}
+PLAIN = {"marl-defaults": ("MAPPO (15x4 epochs)", "MAPPO"),
+         "table1-defaults": ("PPO (15x4 epochs)", "PPO (5x4 epochs)")}
 TAUGHT = {
     "marl-defaults": {"uniform-options": "MAPPO+uniform-options", "full-state chooser": "MAPPO+oracle",
                       "local chooser": "MAPPO+oracle-local", "LLM, round 1": "MAPPO+LLM (1 round)",
