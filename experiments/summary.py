@@ -7,9 +7,10 @@ Reads the reports of the tables run on ``llm4marl train``'s defaults with nothin
 each teacher's median env steps to 90 % training success, as a fraction of plain MAPPO/PPO at its
 best, with normalised AULC and greedy / sampled eval success) and ``summary.png`` (the same, per
 seed). Nothing is trained; a table not run yet is left out with a line saying so. Plain MAPPO/PPO
-"at its best" is whichever of its two settings in the table (MAPPO: its defaults, 5 x 1, and 15 x 4
-epochs x minibatches; PPO: 15 x 4 and 5 x 4) reaches 90 % on more seeds, then sooner: each baseline
-with its own best settings.
+"at its best" is whichever of its settings reaches 90 % on more seeds, then sooner (MAPPO: its
+defaults, 5 x 1, and 15 x 4 epochs x minibatches; PPO: 5 x 4 on today's defaults and 5 x 4 with the
+`gru` actor and MAPPO's critic, table1-student-5x4's, the same datasets, seeds and budget): each
+baseline with its own best settings.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = ("plain at its best", "uniform-options", "full-state chooser", "local chooser", "LLM, round 1",
            "LLM + debate")
 PLAIN = {"marl-defaults": ("MAPPO (15x4 epochs)", "MAPPO"),
-         "table1-defaults": ("PPO (15x4 epochs)", "PPO (5x4 epochs)")}
+         "table1-defaults": ("PPO (5x4 epochs)",)}
 TAUGHT = {
     "marl-defaults": {"uniform-options": "MAPPO+uniform-options", "full-state chooser": "MAPPO+oracle",
                       "local chooser": "MAPPO+oracle-local", "LLM, round 1": "MAPPO+LLM (1 round)",
@@ -35,6 +36,10 @@ TAUGHT = {
     "table1-defaults": {"uniform-options": "PPO+uniform-options", "full-state chooser": "PPO+oracle",
                         "LLM, round 1": "PPO+LLM"},  # one agent: no debate; the local chooser is the chooser
 }
+#: plain rows of earlier tables (same datasets, seeds and budget, older defaults) that count as the plain
+#: baseline's own settings too: PPO with the gru actor and MAPPO's critic at 5 x 4 learnt SimpleDoorKey
+#: sooner than PPO does on today's defaults
+EARLIER_PLAIN = {"table1-defaults": (("table1-student-5x4", "PPO"),)}
 #: why a cell is empty
 EMPTY = {("table1-defaults", "local chooser"): "= chooser", ("table1-defaults", "LLM + debate"): "one agent"}
 
@@ -90,7 +95,14 @@ def summarise(results: Path) -> tuple[str, list[tuple[str, dict[str, dict[str, A
         groups = json.loads(path.read_text())
         for env in dict.fromkeys(g["env"] for g in groups):
             rows = {g["label"]: g for g in groups if g["env"] == env and "normalised_aulc" in g}
-            base = best_plain(rows, PLAIN[table])
+            labels = PLAIN[table]
+            for other, label in EARLIER_PLAIN.get(table, ()):
+                if (results / other / "report.json").is_file():
+                    for g in json.loads((results / other / "report.json").read_text()):
+                        if g["env"] == env and g["label"] == label:
+                            name = f"{label}, {other}"
+                            rows[name], labels = {**g, "label": name}, (*labels, name)
+            base = best_plain(rows, labels)
             if base is None:
                 continue
             shown = {COLUMNS[0]: base}
