@@ -35,6 +35,7 @@ app = typer.Typer(
 console = Console(soft_wrap=True)  # summary lines stay whole (grep, logs); tables wrap on their own
 err_console = Console(stderr=True, soft_wrap=True)
 F = TypeVar("F", bound=Callable[..., Any])
+FAILED_SHOWN = 10  # eval prints the seeds of this many failed episodes per mode
 
 
 def _user_errors(fn: F) -> F:
@@ -625,6 +626,12 @@ def evaluate(
         if r.extra and r.extra.get("unlabelled_steps", 0) > 0:
             console.print(f"[dim]{r.mode}: {r.extra['unlabelled_steps']:.1%} of the steps met a situation the "
                           f"store has no label for; those acted uniformly over the admissible options.[/]")
+    for r in results:
+        if r.failed_seeds:
+            shown = ", ".join(map(str, r.failed_seeds[:FAILED_SHOWN]))
+            more = f" and {len(r.failed_seeds) - FAILED_SHOWN} more" if len(r.failed_seeds) > FAILED_SHOWN else ""
+            console.print(f"[dim]{r.mode}: failed on the episodes of seed {shown}{more} (every one in "
+                          f"{where.name}'s failed_seeds).[/]")
     console.print(f"wrote {where}")
 
 

@@ -40,10 +40,25 @@ def test_eval_a_trained_run(runs):
         lo, hi = r.success_ci95
         assert 0 <= lo <= r.success_rate <= hi <= 1
         assert 0 < r.episode_length <= 720
+        assert len(r.failed_seeds) == 4 - r.successes and set(r.failed_seeds) <= {5, 6, 7, 8}
     saved = json.loads((runs[0] / EVAL_FILE).read_text())
     assert [r["mode"] for r in saved["results"]] == ["greedy", "sampled"]
+    assert [r["failed_seeds"] for r in saved["results"]] == [list(r.failed_seeds) for r in results]
     # the same seeds give the same numbers
     assert evaluate_run(runs[0], episodes=4, seed=5, save=False) == results
+
+
+def test_a_failed_greedy_episode_fails_again_played_alone(runs):
+    """The seeds eval records are the episodes to look at: greedy, each one replays as it went."""
+    (greedy,) = evaluate_run(runs[0], episodes=6, seed=0, modes=("greedy",), save=False)
+    assert greedy.failed_seeds, "a 3-iteration student should fail some of 6 episodes"
+    for s in greedy.failed_seeds[:2]:
+        (alone,) = evaluate_run(runs[0], episodes=1, seed=s, modes=("greedy",), save=False)
+        assert alone.successes == 0 and alone.failed_seeds == (s,)
+    won = sorted({0, 1, 2, 3, 4, 5} - set(greedy.failed_seeds))
+    if won:
+        (alone,) = evaluate_run(runs[0], episodes=1, seed=won[0], modes=("greedy",), save=False)
+        assert alone.successes == 1 and alone.failed_seeds == ()
 
 
 def test_the_scripted_chooser_alone_always_succeeds():
@@ -128,6 +143,8 @@ def test_cli_eval_and_report(runs, tmp_path: Path):
     r = cli.invoke(app, ["eval", str(runs[1]), "--episodes", "2"])
     assert r.exit_code == 0, r.output
     assert "greedy" in r.output and "95 % interval" in r.output
+    failed = [r["failed_seeds"] for r in json.loads((runs[1] / EVAL_FILE).read_text())["results"]]
+    assert ("failed on the episodes of seed" in r.output) == any(failed)  # the seeds to look at, printed
     r = cli.invoke(app, ["eval", "--env", "RedBlueDoors-6x6", "--oracle", "--episodes", "2", "--out",
                          str(tmp_path / "o")])
     assert r.exit_code == 0, r.output

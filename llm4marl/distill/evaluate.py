@@ -23,7 +23,7 @@ from llm4marl.datasets.files import atomic_write_bytes
 from llm4marl.distill.actors import ActorInput, build_actor
 from llm4marl.distill.metrics import wilson_interval
 from llm4marl.distill.networks import fuse
-from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
+from llm4marl.distill.rollout import ActorPolicy, Played, play, teacher_policy
 from llm4marl.distill.runs import EVAL_FILE, checkpoint_path, load_checkpoint, read_config
 from llm4marl.envs import make, resolve
 from llm4marl.envs.adapter import GridParallelEnv
@@ -45,18 +45,20 @@ class EvalResult:
     episode_length: float
     seed: int
     extra: dict[str, float] | None = None  # e.g. the teacher's share of steps without a label
+    failed_seeds: tuple[int, ...] = ()     # the episodes that did not succeed, to look at one again
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["success_ci95"] = list(self.success_ci95)
+        d["failed_seeds"] = list(self.failed_seeds)
         return d
 
 
-def _result(label: str, env: str, mode: str, episodes: int, seed: int, played: tuple[int, float, float],
+def _result(label: str, env: str, mode: str, episodes: int, seed: int, played: Played,
             extra: dict[str, float] | None = None) -> EvalResult:
-    successes, ret, length = played
+    successes, ret, length, failed = played
     return EvalResult(label, env, mode, episodes, successes, successes / episodes, wilson_interval(successes, episodes),
-                      ret, length, seed, extra)
+                      ret, length, seed, extra, failed)
 
 
 def load_actor(run: Path, checkpoint: str = "latest") -> tuple[dict[str, Any], ActorInput, torch.nn.Module]:

@@ -9,7 +9,7 @@ teacher, the chooser and actors with memory) to the agents' actions; :func:`play
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -24,12 +24,21 @@ from llm4marl.pipeline.situation import SituationTracker
 Policy = Callable[[GridParallelEnv, SituationTracker | None, dict], dict[str, int]]
 
 
+class Played(NamedTuple):
+    """What :func:`play` saw: successes, the mean return and length, the seeds of the failed episodes."""
+
+    successes: int
+    mean_return: float
+    mean_length: float
+    failed: tuple[int, ...]
+
+
 def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = False,
          oracle: bool | str | None = False,
-         text_version: int = 1, **env_kwargs: Any) -> tuple[int, float, float]:
-    """Run ``episodes`` episodes on seeds ``seed + i``: (successes, mean return, mean length)."""
+         text_version: int = 1, **env_kwargs: Any) -> Played:
+    """Run ``episodes`` episodes on seeds ``seed + i``."""
     env = make(env_id, **env_kwargs)
-    successes, returns, lengths = 0, [], []
+    returns, lengths, failed = [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         if hasattr(policy, "reset"):
@@ -44,11 +53,12 @@ def play(env_id: str, policy: Policy, episodes: int, seed: int, tracker: bool = 
             steps += 1
             if follow is not None and env.agents:
                 follow.update(obs)
-        successes += bool(env.world.success)
+        if not env.world.success:
+            failed.append(seed + i)
         returns.append(total)
         lengths.append(steps)
     env.close()
-    return successes, float(np.mean(returns)), float(np.mean(lengths))
+    return Played(episodes - len(failed), float(np.mean(returns)), float(np.mean(lengths)), tuple(failed))
 
 
 class ActorPolicy:

@@ -214,11 +214,10 @@ class Trainer:
         """The teacher's mean return acting alone (sampled pi_T) on training's evaluation seeds."""
         assert self.teacher is not None
         counts = [0, 0]
-        _, ret, _ = play(self.env_id, teacher_policy(self.teacher, False, TRAIN_EVAL_SEED, counts),
-                         self.config.eval_episodes, TRAIN_EVAL_SEED, tracker=True,
-                         oracle=self.teacher.chooser, text_version=self.teacher.text_version,
-                         **self.config.env_kwargs)
-        return ret
+        return play(self.env_id, teacher_policy(self.teacher, False, TRAIN_EVAL_SEED, counts),
+                    self.config.eval_episodes, TRAIN_EVAL_SEED, tracker=True,
+                    oracle=self.teacher.chooser, text_version=self.teacher.text_version,
+                    **self.config.env_kwargs).mean_return
 
     # -- one iteration ------------------------------------------------------------------------------
     def iteration(self) -> dict[str, float]:
@@ -441,9 +440,9 @@ class Trainer:
     # -- evaluation ---------------------------------------------------------------------------------
     def evaluate(self, episodes: int, greedy: bool = True, seed_base: int = TRAIN_EVAL_SEED) -> dict[str, float]:
         """Fixed seeds, fresh envs; the training state is untouched."""
-        successes, ret, length = play(self.env_id, ActorPolicy(self.actor, self.actor_input, greedy, seed_base),
-                                      episodes, seed_base, tracker=self.actor_input.needs_memory,
-                                      **self.config.env_kwargs)
+        successes, ret, length, _ = play(self.env_id, ActorPolicy(self.actor, self.actor_input, greedy, seed_base),
+                                         episodes, seed_base, tracker=self.actor_input.needs_memory,
+                                         **self.config.env_kwargs)
         return {"eval_success_rate": successes / episodes, "eval_mean_return": ret, "eval_episode_length": length}
 
     # -- checkpoints --------------------------------------------------------------------------------
