@@ -539,6 +539,8 @@ def train(
 
   llm4marl eval runs/llm --checkpoint best --episodes 200 --seed 7
 
+  llm4marl eval runs/llm --seed 20080 --episodes 1 --out /tmp/one   (one failed episode again; runs/llm/eval.json stays)
+
   llm4marl eval --teacher data/rbd --out runs/teacher        (the LLM teacher alone, acting with pi_T)
 
   llm4marl eval --teacher data/rbd --avoid-failures --out runs/teacher-af   (less the options that fail, sharpened
@@ -558,7 +560,9 @@ def evaluate(
         help="The teacher alone: a labelled dataset DIR, or uniform | oracle[-local][:P] (with --env).")] = None,
     oracle: Annotated[bool, typer.Option("--oracle", help="Evaluate the scripted chooser (with --env).")] = False,
     env: Annotated[str | None, typer.Option("--env", "-e", help="Env id, for --teacher CONTROL and --oracle.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Where eval.json goes (--teacher, --oracle).")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", "-o", help="Where eval.json goes (a RUN's: RUN/eval.json unless given; --teacher, --oracle: "
+        "needed).")] = None,
     teacher_id: Annotated[str | None, typer.Option(help="--teacher DATA: which of its teachers, if it has several.")
                           ] = None,
     env_arg: Annotated[list[str] | None, typer.Option(
@@ -585,8 +589,10 @@ def evaluate(
     if run is not None:
         if env_kwargs:
             raise UserError("eval RUN plays the env the run was trained on; --env-arg is for --teacher and --oracle.")
-        results = ev.evaluate_run(run, episodes, seed, checkpoint)
-        where = run / ev.EVAL_FILE
+        results = ev.evaluate_run(run, episodes, seed, checkpoint, save=out is None)
+        where = run / ev.EVAL_FILE if out is None else out / ev.EVAL_FILE
+        if out is not None:  # the run's own eval.json (what report reads) stays as it was
+            ev.save_results(where, results, {"run": str(run), "checkpoint": checkpoint})
     else:
         if out is None:
             raise UserError("--teacher and --oracle need --out DIR (where eval.json goes).")

@@ -143,8 +143,14 @@ def test_cli_eval_and_report(runs, tmp_path: Path):
     r = cli.invoke(app, ["eval", str(runs[1]), "--episodes", "2"])
     assert r.exit_code == 0, r.output
     assert "greedy" in r.output and "95 % interval" in r.output
-    failed = [r["failed_seeds"] for r in json.loads((runs[1] / EVAL_FILE).read_text())["results"]]
+    saved = json.loads((runs[1] / EVAL_FILE).read_text())
+    failed = [r["failed_seeds"] for r in saved["results"]]
     assert ("failed on the episodes of seed" in r.output) == any(failed)  # the seeds to look at, printed
+    r = cli.invoke(app, ["eval", str(runs[1]), "--episodes", "1", "--seed", "3", "--out", str(tmp_path / "one")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((runs[1] / EVAL_FILE).read_text()) == saved  # --out: the run's own eval.json stays
+    one = json.loads((tmp_path / "one" / EVAL_FILE).read_text())
+    assert [x["episodes"] for x in one["results"]] == [1, 1] and one["run"] == str(runs[1])
     r = cli.invoke(app, ["eval", "--env", "RedBlueDoors-6x6", "--oracle", "--episodes", "2", "--out",
                          str(tmp_path / "o")])
     assert r.exit_code == 0, r.output
