@@ -52,6 +52,8 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
      str(PROMPTS / "kshot-wait.txt"), True, 1, {}),
     ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
      {}),
+    ("4-shot, noisy channel (the observation scored after each option)", str(PROMPTS / "kshot-channel.txt"), False,
+     1, {}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )

@@ -111,6 +111,46 @@ def test_calibrated_scores_subtract_the_content_free_prompt(llm):
         Teacher(llm, cot, TeacherSpec(llm.name, llm.sha256, "cot", cot.sha256, calibrate="na"), task)
 
 
+def test_a_channel_template_scores_the_observation_after_each_option(llm):
+    """direction: channel — option k's value is log P(observation | the prompt with option k), the
+    prompt without the observation scored once per (agent, options, debate); checked against scoring
+    each option's whole prompt on its own."""
+    from llm4marl.pipeline.teacher import Ask, softmax
+
+    template = load_template(Path(__file__).parents[1] / "benchmarks" / "prompts" / "kshot-channel.txt")
+    task = task_for("redbluedoors", {})
+    options = ("explore", "go to red door", "open red door", "wait")
+    seen = "You are agent 1. Agent 1 sees a closed red door and agent 2, and holds nothing."
+    calls = []
+
+    class Counting:
+        def __getattr__(self, name):
+            return getattr(llm, name)
+
+        def score(self, prefix, continuations, batch_options=False):
+            calls.append(prefix)
+            return llm.score(prefix, continuations, batch_options)
+
+    spec = TeacherSpec(llm.name, llm.sha256, template.name, template.sha256, rounds=1)
+    teacher = Teacher(Counting(), template, spec, task)
+    got = teacher.answer(Ask("c", 0, 1, seen, options, "")).probs
+    again = teacher.answer(Ask("d", 0, 1, seen.replace("agent 2", "a blue door"), options, ""))
+    assert len(calls) == 3  # two observations and, once for both, the prompt without one
+    reference = []
+    for o in options:
+        head = template.render(task, seen, 0, options, "", o)[: -len(seen)].rstrip()
+        reference.append(llm.score(head, [" " + seen]).logprobs[0])
+    assert np.allclose(got, softmax(np.array(reference)), atol=0.02)  # llama.cpp's batch-shape noise only
+    assert not np.allclose(got, again.probs, atol=1e-3)
+    assert again.calls[0].prompt.endswith("Action: {explore}\nObservation: " + seen.replace("agent 2", "a blue door"))
+    with pytest.raises(UserError, match="channel template"):
+        Teacher(llm, template, TeacherSpec(llm.name, llm.sha256, template.name, template.sha256, mode="sample"),
+                task)
+    with pytest.raises(UserError, match="channel template"):
+        Teacher(llm, template, TeacherSpec(llm.name, llm.sha256, template.name, template.sha256, calibrate="na"),
+                task)
+
+
 def test_label_a_small_dataset(tiny, tmp_path, llm):
     data = _copy(tiny, tmp_path)
     result = label(LabelConfig(data=data, rounds=2), backend=llm)

@@ -54,6 +54,31 @@ def test_template_files_are_checked(tmp_path):
     assert parse_template(good.read_text(), "x").sha256 == template.sha256
 
 
+def test_channel_templates_are_checked(tmp_path):
+    """direction: channel — the option weighed is $option and the body ends with $observation."""
+    channel = load_template(Path(__file__).parents[1] / "benchmarks" / "prompts" / "kshot-channel.txt")
+    assert channel.channel and not load_template("kshot").channel
+    obs = "You are agent 1. Agent 1 sees a closed red door, and holds nothing."
+    text = channel.render(task_for("redbluedoors", {}), obs, 0, OPTS, "Agent 2 performs explore.\n", "open red door")
+    assert text.endswith("Agent 2 performs explore.\nAction: {open red door}\nObservation: " + obs)
+    t = tmp_path / "t.txt"
+    for body, why in (("$task\nA: {$option}\nO: $observation\nmore", "at the very end"),
+                      ("$observation\nA: {$option}\nO: $observation", "once"),
+                      ("$task\nO: $observation", "names the option")):
+        t.write_text(f"name: c\ndirection: channel\n---\n{body}")
+        with pytest.raises(UserError, match=why):
+            load_template(t)
+    t.write_text("name: c\ndirection: channel\nreasoning_tokens: 8\n---\nA: {$option}\nO: $observation")
+    with pytest.raises(UserError, match="does not reason"):
+        load_template(t)
+    t.write_text("name: d\nanswer_cue: A: {\n---\n$option $observation\nA: {")
+    with pytest.raises(UserError, match="only a channel template"):
+        load_template(t)
+    t.write_text("name: d\ndirection: sideways\n---\n$observation")
+    with pytest.raises(UserError, match="choose direct or channel"):
+        load_template(t)
+
+
 def test_parse_reply_reads_the_first_admissible_option():
     cue = "Action: {"
     assert parse_reply("open red door}", cue, OPTS) == "open red door"

@@ -20,6 +20,13 @@ c(s)), ``$agent`` (its number, from 1), ``$options`` (its admissible options, co
 the style of :data:`DEBATES`; empty in round 1).
 The body ends where the model writes: right after the answer cue, or, with ``reasoning_tokens``,
 where its reasoning starts. The sha256 of the file's bytes identifies the template in every label.
+
+A template with ``direction: channel`` in its header is the other way round (Min et al., 2022, "Noisy
+Channel Language Model Prompting"): its worked examples give the action first and then what the
+agent saw, its body names the option to weigh as ``$option`` and ends with ``$observation``, and
+the teacher scores how likely the observation is after each option, log P(c(s) | option), instead
+of how likely each option is after the observation. Every option is then weighed on the same text,
+so none wins by being short or common (the surface-form competition the direct form suffers).
 """
 
 from __future__ import annotations
@@ -39,7 +46,8 @@ BUILTIN = ("kshot", "zeroshot", "options", "cot")
 #: Built-in templates whose worked examples are of one env family, written by hand from its task
 #: sentence (prior knowledge, like the task sentence): measured better there only (README, teacher quality).
 FAMILY_TEMPLATES = ("kshot-lockedhallway",)
-PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate"})
+PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate", "option"})
+DIRECTIONS = ("direct", "channel")
 #: The terminator closing every option: "pick up" cannot take the mass of "pick up red key".
 CLOSE = "}"
 
@@ -68,17 +76,23 @@ class Template:
     body: str
     sha256: str
     source: str  # "builtin:kshot" or a file path
+    direction: str = "direct"  # channel: the observation is scored after each option (module doc)
 
     @property
     def lists_options(self) -> bool:
         return "$options" in self.body
 
+    @property
+    def channel(self) -> bool:
+        return self.direction == "channel"
+
     def render(self, task: str, observation: str, agent: int, options: tuple[str, ...],
-               debate: str = "") -> str:
+               debate: str = "", option: str = "") -> str:
+        """The prompt; a channel template's with ``option`` as the one weighed (it ends with ``observation``)."""
         body = self.body.replace("$debate\n", "${debate}")
         return string.Template(body).substitute(
             task=task, observation=observation, agent=str(agent + 1), options=", ".join(options),
-            debate=debate)
+            debate=debate, option=option)
 
 
 #: How a debate round tells an agent what the others chose in the round before (``label --debate``):
@@ -130,10 +144,14 @@ def parse_template(text: str, source: str) -> Template:
             if not colon:
                 raise UserError(f"prompt template {source}: header line {line!r} is not 'key: value'.")
             fields[key.strip()] = value.split("  #")[0].strip()
-    missing = {"name", "answer_cue"} - set(fields)
+    direction = fields.get("direction", "direct")
+    if direction not in DIRECTIONS:
+        raise UserError(f"prompt template {source}: direction {direction!r}; choose {' or '.join(DIRECTIONS)}.")
+    missing = ({"name", "answer_cue"} if direction == "direct" else {"name"}) - set(fields)
     if missing:
         raise UserError(f"prompt template {source} lacks header field(s): {', '.join(sorted(missing))}.")
-    used = {m.group(1) or m.group(2) for m in re.finditer(r"\$(?:(\w+)|\{(\w+)\})", body)}
+    found = [m.group(1) or m.group(2) for m in re.finditer(r"\$(?:(\w+)|\{(\w+)\})", body)]
+    used = set(found)
     unknown = used - PLACEHOLDERS
     if unknown:
         raise UserError(f"prompt template {source} uses unknown placeholder(s) ${', $'.join(sorted(unknown))}; "
@@ -145,13 +163,23 @@ def parse_template(text: str, source: str) -> Template:
         version = int(fields.get("version", "1"))
     except ValueError as e:
         raise UserError(f"prompt template {source}: {e}") from None
-    if reasoning == 0 and not body.rstrip("\n").endswith(fields["answer_cue"]):
+    body = body.rstrip("\n")
+    if direction == "channel":
+        if reasoning or "option" not in used or found.count("observation") != 1 or \
+                not re.search(r"\$(observation|\{observation\})$", body):
+            raise UserError(f"prompt template {source}: a channel template names the option weighed as $option, "
+                            "uses $observation once, at the very end of its body, and does not reason "
+                            "(reasoning_tokens 0).")
+    elif "option" in used:
+        raise UserError(f"prompt template {source} uses $option, which only a channel template has "
+                        "(header 'direction: channel').")
+    elif reasoning == 0 and not body.endswith(fields["answer_cue"]):
         raise UserError(f"prompt template {source}: with reasoning_tokens 0 the body must end with its "
                         f"answer_cue {fields['answer_cue']!r}.")
-    body = body.rstrip("\n")
-    return Template(fields["name"], version, fields.get("description", ""), reasoning, fields["answer_cue"],
-                    fields.get("answer_line", fields["answer_cue"]), body,
-                    hashlib.sha256(text.encode()).hexdigest(), source)
+    cue = fields.get("answer_cue", "")
+    return Template(fields["name"], version, fields.get("description", ""), reasoning, cue,
+                    fields.get("answer_line", cue), body, hashlib.sha256(text.encode()).hexdigest(), source,
+                    direction)
 
 
 def load_template(name_or_path: str | Path) -> Template:

@@ -206,8 +206,12 @@ class Teacher:
         if spec.calibrate != "none" and template.reasoning_tokens:
             raise UserError(f"--calibrate needs a template without reasoning; {template.name} reasons first "
                             "(its content-free prompt would need reasoning of its own).")
+        if template.channel and (spec.mode != "score" or spec.calibrate != "none"):
+            raise UserError(f"{template.name} is a channel template: it scores the observation after each option, "
+                            "so it needs --mode score and no --calibrate (it weighs no option's prior to begin with).")
         self._answers: dict[AnswerKey, list[float]] = {}
         self._calibration: dict[tuple[int, tuple[str, ...], str], np.ndarray] = {}
+        self._priors: dict[tuple[int, tuple[str, ...], str], Scores] = {}
 
     def remember(self, agent: int, text: str, options: tuple[str, ...], debate: str, probs: list[float]) -> None:
         """Score mode: the answer to the prompt of (agent, text, options, debate) is ``probs``."""
@@ -215,7 +219,9 @@ class Teacher:
             self._answers[answer_key(self.spec, Ask("", agent, 0, text, tuple(options), debate))] = list(probs)
 
     def prompt(self, observation: str, agent: int, options: tuple[str, ...], debate: str) -> str:
-        return self.template.render(self.task, observation, agent, options, debate)
+        """The prompt (a channel template's: the longest of them, with the longest option)."""
+        option = max(options, key=len) if self.template.channel else ""
+        return self.template.render(self.task, observation, agent, options, debate, option)
 
     # -- one (agent, round) -------------------------------------------------------------------------
     def _score(self, context_id: str, agent: int, round_: int, observation: str,
@@ -225,6 +231,13 @@ class Teacher:
         total = np.zeros(len(options))
         for r in range(min(rotations, len(options))):
             order = options[r:] + options[:r]
+            if template.channel:
+                values, prompt, scores = self._channel(agent, order, observation, debate)
+                probs = softmax(values)
+                total += np.asarray([dict(zip(order, probs, strict=True))[o] for o in options])
+                calls.append(Call(agent, round_, prompt, "", [float(v) for v in values], scores.prompt_tokens, 0,
+                                  scores.seconds, 0))
+                continue
             prompt = self.prompt(observation, agent, order, debate)
             reasoning, n_reason, seconds = "", 0, 0.0
             if template.reasoning_tokens:
@@ -266,6 +279,29 @@ class Teacher:
             scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=self.spec.batch_options)
             self._calibration[key] = self._values(scores)
         return self._calibration[key]
+
+    def _channel(self, agent: int, order: tuple[str, ...], observation: str, debate: str
+                 ) -> tuple[np.ndarray, str, Scores]:
+        """A channel template's option values: log P(observation | the prompt up to it, with option k),
+        the log-likelihood of the prompt with the observation less that of the prompt without it (the
+        latter does not depend on the observation, so it is scored once per (agent, options, debate)
+        and remembered). With ``length_norm``, per token of the observation. Returns the values, the
+        prompt of the first option (for the transcript) and the scoring of this observation."""
+        heads = [self.template.render(self.task, observation, agent, order, debate, o)[: -len(observation)]
+                 for o in order]
+        cut = self.template.render(self.task, observation, agent, order, debate, "\0").index("\0")
+        common = heads[0][:cut]  # the prompt before the option: the same for every option
+        joint = self.backend.score(common, [h[len(common):] + observation for h in heads],
+                                   batch_options=self.spec.batch_options)
+        key = (agent, order, debate)
+        if key not in self._priors:  # ends before the space that runs into the observation's first word
+            self._priors[key] = self.backend.score(common, [h[len(common):].rstrip() for h in heads],
+                                                   batch_options=self.spec.batch_options)
+        prior = self._priors[key]
+        values = np.asarray(joint.logprobs, dtype=np.float64) - np.asarray(prior.logprobs, dtype=np.float64)
+        if self.spec.length_norm:
+            values = values / np.maximum(np.asarray(joint.lengths) - np.asarray(prior.lengths), 1)
+        return values, heads[0] + observation, joint
 
     def _sample(self, context_id: str, agent: int, round_: int, observation: str,
                 options: tuple[str, ...], debate: str, calls: list[Call]) -> tuple[list[float], bool]:
