@@ -186,3 +186,22 @@ def test_debate_lines_say_the_others_choices_in_three_styles():
     assert debate_lines(said, 0, "plans") != debate_lines(said, 0)
     with pytest.raises(UserError, match="unknown --debate"):
         debate_lines(said, 0, "argue")
+
+
+def test_template_ensembles_average_probabilities_or_log_probabilities() -> None:
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "benchmarks" / "teacher_ensemble.py"
+    spec = importlib.util.spec_from_file_location("teacher_ensemble", path)
+    ens = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ens)
+    options = ("explore", "wait")
+    a = {("c", 0): (options, [0.9, 0.1]), ("c", 1): (options, [0.5, 0.5])}
+    b = {("c", 0): (options, [0.1, 0.9]), ("d", 0): (options, [0.2, 0.8])}
+    mean = ens.combine([a, b], "mean")
+    assert list(mean) == [("c", 0)]  # only the pairs both have
+    assert mean[("c", 0)][1] == pytest.approx([0.5, 0.5])
+    geo = ens.combine([a, {("c", 0): (options, [0.5, 0.5])}], "geo")  # sqrt(.45) : sqrt(.05) = 3 : 1
+    assert geo[("c", 0)][1] == pytest.approx([0.75, 0.25])
+    with pytest.raises(SystemExit, match="other options"):
+        ens.combine([a, {("c", 0): (("explore", "go to key"), [0.5, 0.5])}], "mean")
