@@ -355,12 +355,14 @@ def main() -> None:
             settings = {**stage(exp, env, "train"), **{k: v for k, v in m.items() if k != "label"}}
             uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
                                                                    settings.get("teacher_coef", 1.0) > 0)
-            reads_data = uses_labels or settings.get("avoid_failures", False)  # its exploratory episodes
+            # its exploratory episodes (avoid_failures), or where it has labels (only_labelled)
+            reads_data = uses_labels or settings.get("avoid_failures", False) or settings.get("only_labelled", False)
+            reads_labels = uses_labels or settings.get("only_labelled", False)
             for seed in exp["seeds"]:
                 cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed, "threads": 1,
                        "label": m["label"], "labels": str(path) if reads_data else None,
-                       "teacher_id": teacher_id if uses_labels else None, **settings}
-                if not uses_labels:
+                       "teacher_id": teacher_id if reads_labels else None, **settings}
+                if not reads_labels:
                     cfg.pop("teacher_id")
                 jobs.append(("train", cfg))
         for entry in exp.get("alone", []):

@@ -362,3 +362,57 @@ def test_debate_in_plans_and_distributions_is_stored_and_reused(tiny, tmp_path, 
         rebuilt = sorted((c.context_id, lab.agent, lab.round, list(lab.probs)) for c in again for lab in c.labels)
         assert rebuilt == [(cid, a, r, list(probs)) for cid, a, r, _, probs, _ in _labels(data)]
     assert len(ids) == 2
+
+
+def test_each_labels_part_names_the_build_that_scored_it_and_another_build_is_said(
+        tiny: Path, llm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture):
+    """Scores agree to the bit on one llama.cpp build and CPU only (docs/results.md, "Where labels
+    differ"): each labels part records what scored it, the card shows it, and labelling more of a teacher
+    on another build warns, naming both."""
+    from llm4marl.datasets.card import builds, render_card
+    from llm4marl.pipeline.backends import llama_build
+
+    here = llama_build()
+    assert here.startswith("llama-cpp-python ") and "CPU" in here
+    data = _copy(tiny, tmp_path)
+    first = label(LabelConfig(data=data, rounds=1, limit=1), backend=llm)
+    manifest = Dataset.open(data).manifest
+    assert builds(manifest, first.teacher_id) == {here: 1}
+    assert here in render_card(manifest)
+    monkeypatch.setattr(llm, "build", "another build")
+    with caplog.at_level("WARNING", logger="llm4marl"):
+        label(LabelConfig(data=data, rounds=1, limit=2), backend=llm)
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "labelling on another build" in said and f"1 contexts by {here}" in said
+    assert builds(Dataset.open(data).manifest, first.teacher_id) == {here: 1, "another build": 1}
+    caplog.clear()
+    monkeypatch.undo()  # back on this machine's build: the other one's context is said
+    with caplog.at_level("WARNING", logger="llm4marl"):
+        label(LabelConfig(data=data, rounds=1, limit=3), backend=llm)
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert f"labelling on {here}" in said and "1 contexts by another build" in said and f"by {here}" not in said
+
+
+def test_label_drift_counts_the_choices_and_probabilities_two_labellings_differ_by(labelled: Path, tmp_path: Path):
+    import importlib.util
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(__file__).parents[1] / "benchmarks" / "label_drift.py"
+    spec = importlib.util.spec_from_file_location("label_drift", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    ds = Dataset.open(labelled)
+    tid = next(iter(ds.manifest["teachers"]))
+    rows = len(_labels(labelled))
+    assert bench.drift(ds, ds, tid) == {"labels": rows, "choices_differ": 0, "mean_abs_dp": 0.0, "max_abs_dp": 0.0}
+    moved = _copy(labelled, tmp_path)
+    part = sorted((moved / "labels").glob("*.parquet"))[0]
+    table = pq.read_table(part).to_pylist()
+    for r in table:  # each distribution reversed: a choice moves wherever it was not a tie
+        r["probs"] = r["probs"][::-1]
+        r["choice"] = r["options"][max(range(len(r["probs"])), key=r["probs"].__getitem__)]
+    pq.write_table(pa.Table.from_pylist(table, schema=pq.read_schema(part)), part)
+    out = bench.drift(ds, Dataset.open(moved), tid)
+    assert out["labels"] == rows and 0 < out["choices_differ"] <= len(table) and out["max_abs_dp"] > 0

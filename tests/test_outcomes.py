@@ -135,3 +135,33 @@ def test_by_default_the_llm_is_filtered_and_sharpened_only_where_the_data_shows_
     assert differ == [], {k: (row[k], raw[k]) for k in differ}  # labels as they are
     old = TrainConfig.from_json({"env": "RedBlueDoors-6x6", "out": "x", "labels": str(labelled)})
     assert not old.avoid_failures and old.teacher_temperature == 1.0  # a run of before 2026-12-21 loads as it ran
+
+
+def test_only_labelled_keeps_a_control_to_the_situations_the_labels_cover(labelled: Path, tmp_path: Path):
+    """--only-labelled: the chooser teaches exactly where the LLM has a label (its coverage, its own choices),
+    so a training run's label hit rate is the LLM's and nothing is taught elsewhere."""
+    env = make("RedBlueDoors-6x6")
+    tracker = SituationTracker(env, oracle="local")
+    tracker.reset(env.reset(seed=0)[0])
+    here = frozenset({(tracker.context_id, 0)})
+    only = TeacherPolicy("oracle-local", where=here)
+    assert only.distribution(tracker, 0) is not None and only.option_probs(tracker, 0) is not None
+    assert only.distribution(tracker, 1) is None and only.option_probs(tracker, 1) is None
+    assert TeacherPolicy("oracle-local").distribution(tracker, 1) is not None
+    assert TeacherPolicy("oracle-local", where=frozenset()).distribution(tracker, 0) is None  # no cache across
+
+    def run(**kw: object) -> dict:
+        cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / str(len(kw)), labels=labelled, total_steps=256,
+                          num_envs=2, rollout_steps=64, epochs=1, refresh=False, **kw)
+        return Trainer(cfg).iteration()
+
+    llm = run()
+    chooser = run(teacher="oracle-local")
+    covered = run(teacher="oracle-local", only_labelled=True)
+    assert chooser["label_hit_rate"] == 1.0
+    assert 0 < covered["label_hit_rate"] < 1.0
+    assert covered["label_hit_rate"] == llm["label_hit_rate"]  # one seed: the same first batch of situations
+    with pytest.raises(UserError, match="--only-labelled"):
+        check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), teacher="oracle-local", only_labelled=True))
+    with pytest.raises(UserError, match="--only-labelled"):
+        check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), labels=labelled, only_labelled=True))

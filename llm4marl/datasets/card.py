@@ -126,7 +126,17 @@ def teachers(manifest: dict[str, Any]) -> list[dict[str, Any]]:
         out.append({"teacher_id": tid, **{k: entry.get(k) for k in ("model", "model_sha256", "prompt", "prompt_sha256",
                                                                       "mode", "rounds", "aggregate")},
                     **{k: (counts.get(tid) or {}).get(k, 0) for k in ("contexts", "invalid_contexts", "llm_calls")},
-                    "command": label_command(entry)})
+                    "builds": builds(manifest, tid), "command": label_command(entry)})
+    return out
+
+
+def builds(manifest: dict[str, Any], teacher_id: str) -> dict[str, int]:
+    """What scored a teacher's labels -> its contexts ("unknown": parts older than the record)."""
+    out: dict[str, int] = {}
+    for entry in ((manifest.get("parts") or {}).get(LABELS) or {}).values():
+        if entry.get("teacher_id") == teacher_id:
+            key = entry.get("build", "unknown")
+            out[key] = out.get(key, 0) + entry.get("contexts", 0)
     return out
 
 
@@ -194,6 +204,11 @@ def _labelling(manifest: dict[str, Any]) -> list[str]:
         lines.append("| " + " | ".join(_cell(t[k]) for k in (
             "teacher_id", "model", "model_sha256", "prompt", "prompt_sha256", "mode", "rounds", "aggregate",
             "contexts", "invalid_contexts", "llm_calls")) + " |")
+    lines += ["", "What scored them (llama-cpp-python, CPU, kernels: scores agree to the bit on one build and CPU, "
+              "and can move in the last digits across CPU families):", ""]
+    for t in made:
+        said = "; ".join(f"{n} contexts by `{b}`" for b, n in sorted(t["builds"].items()))
+        lines += [f"- `{t['teacher_id']}`: {said}"]
     lines += ["", "The `llm4marl label` command of each (the model file named by its sha256 above):", ""]
     for t in made:
         lines += [f"- `{t['teacher_id']}`:", "", "  ```bash", f"  {t['command']}", "  ```"]

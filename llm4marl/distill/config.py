@@ -31,6 +31,8 @@ class TrainConfig:
     #                                   out of the env's data, else 1 (resolved by Trainer, recorded) [S]
     avoid_failures: bool | None = None  # drop options that ended --labels' exploratory episodes in failure there;
     #                                   None: on for the LLM's labels, off for the controls (uniform, oracle) [S]
+    only_labelled: bool = False       # a control (uniform, oracle...) teaches only in the situations --labels holds
+    #                                   labels for: the LLM's coverage with the control's choices [O]
     sharpen_where: str = "everywhere" # where teacher_temperature acts: everywhere | failing-envs (all of an env
     #                                   where avoid_failures took something out) | failing-situations [O]
     anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
@@ -142,7 +144,7 @@ ADV_NORMS = ("batch", "return", "off")
 #: default: an old run must load as what it was).
 _ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True,
                                 "fused_input": False, "avoid_failures": False,
-                                "teacher_temperature": 1.0, "sharpen_where": "everywhere"}
+                                "teacher_temperature": 1.0, "sharpen_where": "everywhere", "only_labelled": False}
 
 
 def check(config: TrainConfig) -> None:
@@ -179,6 +181,9 @@ def check(config: TrainConfig) -> None:
     if config.avoid_failures and config.labels is None:
         raise UserError("--avoid-failures learns which options fail from a dataset's exploratory episodes: give "
                         "--labels DATA (with --teacher uniform or oracle too, the dataset is read for that alone).")
+    if config.only_labelled and (config.labels is None or config.teacher_kind in (None, "labels")):
+        raise UserError("--only-labelled lets a control (--teacher uniform, oracle, oracle-local...) teach only where "
+                        "--labels DATA has labels: give both (the LLM's labels teach only there anyway).")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

@@ -19,6 +19,8 @@ in a situation, ``pipeline.outcomes``) those options get p_k = 0 there first and
 renormalised; a distribution with nothing else left is kept as it was. ``sharpen_where`` says where the
 temperature acts: ``everywhere``; ``failing-envs``: everywhere if the filter took anything out anywhere,
 else nowhere; ``failing-situations``: only where it took something out.
+With ``where`` (``train --only-labelled``: the (context, agent) pairs a labelled dataset holds) a control
+teaches there alone and nowhere else: the LLM's coverage with another teacher's choices.
 """
 
 from __future__ import annotations
@@ -72,7 +74,8 @@ class TeacherPolicy:
                  table: Mapping[tuple[str, int], tuple[Sequence[str], Sequence[float]]] | None = None,
                  text_version: int = 1, temperature: float = 1.0,
                  vetoes: Mapping[tuple[str, int], frozenset[str]] | None = None,
-                 sharpen_where: str = "everywhere") -> None:
+                 sharpen_where: str = "everywhere",
+                 where: frozenset[tuple[str, int]] | None = None) -> None:
         self.source, self.p = parse_teacher(kind)
         self.kind = kind
         #: the chooser the trackers must run for this teacher: "full", "local" or None
@@ -90,9 +93,13 @@ class TeacherPolicy:
         if sharpen_where not in SHARPEN_WHERE:
             raise UserError(f"unknown --sharpen-where {sharpen_where!r}; choose {', '.join(SHARPEN_WHERE)}.")
         self.sharpen_where = sharpen_where
+        #: (context_id, agent) pairs outside which this teacher says nothing; None: everywhere
+        self.where = where
         self._coded: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:
+        if self.where is not None and (tracker.context_id, a) not in self.where:
+            return None
         veto = self.vetoes.get((tracker.context_id, a), frozenset())
         if self.source == "labels":
             found = self.table.get((tracker.context_id, a))
@@ -117,6 +124,8 @@ class TeacherPolicy:
 
     def _coded_probs(self, tracker: SituationTracker, a: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The options with p > 0 as skill codes, and their p: computed once per distinct entry."""
+        if self.where is not None and (tracker.context_id, a) not in self.where:
+            return None
         if self.source == "labels":
             key: tuple = (tracker.context_id, a)
         elif self.source == "uniform":

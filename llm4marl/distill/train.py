@@ -68,7 +68,8 @@ class TrainingDiverged(UserError):
 
 def with_dataset_env(config: TrainConfig) -> TrainConfig:
     """``config`` with the env kwargs of its labelled dataset filled in (and checked)."""
-    if config.labels is None or (config.teacher_kind != "labels" and not config.avoid_failures):
+    if config.labels is None or (config.teacher_kind != "labels" and not config.avoid_failures
+                                 and not config.only_labelled):
         return config
     kwargs = env_of_dataset(Dataset.open(config.labels), config.env, config.env_kwargs)
     return replace(config, env_kwargs=kwargs)
@@ -94,15 +95,16 @@ class Trainer:
         self.env_id = spec.id
         kind = config.teacher_kind
         table, text_version = None, 1
-        if kind == "labels" and config.labels is not None:
+        if (kind == "labels" or config.only_labelled) and config.labels is not None:
             table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
             text_version = Dataset.open(config.labels).text_version
         config, vetoes = with_teacher_settings(config)
         if vetoes is not None:
             text_version = Dataset.open(config.labels).text_version
         self.config = config
-        self.teacher = (TeacherPolicy(kind, table, text_version, config.teacher_temperature, vetoes,
-                                      config.sharpen_where)
+        where = frozenset(table) if config.only_labelled and table is not None else None
+        self.teacher = (TeacherPolicy(kind, None if where is not None else table, text_version,
+                                      config.teacher_temperature, vetoes, config.sharpen_where, where)
                         if kind is not None and config.teacher_coef > 0 else None)
         self._refresher: _Refresher | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:

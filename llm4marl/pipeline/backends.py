@@ -21,11 +21,13 @@ keyword of ``Llama(...)`` reaches, so it is set on the parameters ``Llama`` buil
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import http.client
 import json
 import math
 import os
+import platform
 import time
 import urllib.error
 import urllib.request
@@ -65,6 +67,7 @@ class Scores:
 class Backend(Protocol):
     name: str     # model file name or served model id
     sha256: str   # of the model file (in-process) or of the served model id (HTTP)
+    build: str    # what computes its scores (llama_build(), or the server's URL): recorded per labels part
     n_ctx: int
     can_score: bool
 
@@ -92,6 +95,27 @@ def embedded_sha256() -> str | None:
 
         return str(embedded.EXPECTED_SHA256)
     return None
+
+
+@functools.cache
+def llama_build() -> str:
+    """What computes an in-process score here: llama-cpp-python's version, the CPU and the kernels its
+    native build compiled in. Scores are the same to the bit for the same build on the same CPU (any
+    thread count); another CPU family moves them in the last digits and can flip a near tie (measured:
+    docs/results.md, "Where labels differ")."""
+    try:
+        import llama_cpp
+    except ImportError:
+        return "llama-cpp-python not installed"
+    info = llama_cpp.llama_print_system_info()
+    info = (info.decode() if isinstance(info, bytes) else str(info)).strip().rstrip("|").strip()
+    cpu = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.partition(":")[2].strip()
+                break
+    return f"llama-cpp-python {llama_cpp.__version__}; {cpu}; {info}"
 
 
 def check_gguf(path: Path) -> None:
@@ -149,6 +173,7 @@ class LlamaCppBackend:
         self.name = path.name
         known = embedded_sha256() if model_path is None else None
         self.sha256 = known or file_sha256(path)
+        self.build = llama_build()
         self.n_threads = n_threads or max(1, os.cpu_count() or 1)  # llama's default is cores // 2
         try:
             with _no_extra_buffer_types(), suppress_stdout_stderr(disable=False):
@@ -430,6 +455,7 @@ class OpenAIBackend:
         self.base_url = base_url.rstrip("/")
         if not self.base_url.endswith("/v1"):
             self.base_url += "/v1"
+        self.build = f"server {self.base_url}"
         self.timeout = timeout
         self.n_ctx = n_ctx
         self.retries = retries

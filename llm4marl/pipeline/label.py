@@ -12,6 +12,7 @@ machines fill disjoint parts of one dataset.
 from __future__ import annotations
 
 import functools
+import logging
 import time
 import uuid
 from collections.abc import Callable
@@ -25,6 +26,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from llm4marl.datasets import claims
+from llm4marl.datasets.card import builds
 from llm4marl.datasets.format import LABEL_PART, LABEL_PART_RE, LABEL_SCHEMA, LABELS, TRANSCRIPT_SCHEMA, TRANSCRIPTS
 from llm4marl.datasets.store import Dataset, now_iso
 from llm4marl.envs import resolve
@@ -38,6 +40,7 @@ from llm4marl.pipeline.backends import (
     default_model_path,
     embedded_sha256,
     file_sha256,
+    llama_build,
 )
 from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for
 from llm4marl.pipeline.teacher import (
@@ -52,8 +55,8 @@ from llm4marl.pipeline.teacher import (
     spec_dict,
 )
 
+log = logging.getLogger(__name__)
 BACKENDS = ("llama", "openai")
-
 
 @dataclass(frozen=True)
 class LabelConfig:
@@ -281,6 +284,7 @@ def label(
     elif todo:
         if backend is None:
             backend = LlamaCppBackend(model_path, n_ctx=config.n_ctx, n_threads=config.threads)
+        warn_other_builds(dataset, tid, getattr(backend, "build", None))
         teacher = Teacher(backend, template, spec, task)
         remember_stored(dataset, teacher)
         _check_prompt_lengths(teacher, contexts, todo, spec)
@@ -300,23 +304,27 @@ def _label_on_ray(config: LabelConfig, dataset: Dataset, spec: TeacherSpec, temp
     from llm4marl.pipeline.ray_label import label_with_ray
 
     texts = {cid: t for cid, t, _ in items}
+    # the workers' build where they run here (a local Ray), else unknown: a remote node's CPU is its own
+    build = (llama_build() if config.backend == "llama" else f"server {config.base_url}") \
+        if (config.ray or "local") == "local" else None
     backend = {"kind": config.backend, "model_path": None if model_path is None else str(Path(model_path).resolve()),
                "base_url": config.base_url, "model_name": config.model_name, "n_ctx": config.n_ctx,
                "threads": config.threads or 1}
+    warn_other_builds(dataset, spec.teacher_id, build)
     _remove_orphan_transcripts(dataset, spec.teacher_id)
     return label_with_ray(dataset, spec, template, task, backend, items, config.ray or "local", config.workers,
-                          config.batch_contexts, lambda batch: _store(dataset, batch, texts, spec),
+                          config.batch_contexts, lambda batch: _store(dataset, batch, texts, spec, build),
                           stored_answers(dataset, spec), on_progress)
 
 
-def _store(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec
-           ) -> list[ContextLabel]:
+def _store(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec,
+           build: str | None = None) -> list[ContextLabel]:
     """Write what of ``batch`` no writer stored meanwhile (checked under the lock); returns it."""
     with dataset.locked():
         done = labelled_contexts(dataset, spec.teacher_id)
         keep = [r for r in batch if r.context_id not in done]
         if keep:
-            _write_batch(dataset, keep, texts, spec)
+            _write_batch(dataset, keep, texts, spec, build)
     return keep
 
 
@@ -407,7 +415,7 @@ def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, li
                 claim.touch()
                 if on_progress is not None:
                     on_progress(considered, len(items), calls)
-            keep = _store(dataset, batch, texts, spec)
+            keep = _store(dataset, batch, texts, spec, getattr(teacher.backend, "build", None))
             out.already += len(batch) - len(keep)
             out.results.extend(keep)
         finally:
@@ -420,16 +428,28 @@ def label_contexts(dataset: Dataset, teacher: Teacher, items: list[tuple[str, li
     return out
 
 
-def _write_batch(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec) -> None:
+def _write_batch(dataset: Dataset, batch: list[ContextLabel], texts: dict[str, list[str]], spec: TeacherSpec,
+                 build: str | None = None) -> None:
     """Transcripts, then labels under the same part name (a context counts as labelled once its
-    labels part exists)."""
+    labels part exists); the labels part's entry names the ``build`` that scored it, when known."""
     tid = spec.teacher_id
     label_table, call_table = _tables(batch, texts, spec)
     name = LABEL_PART.format(teacher=tid, batch=uuid.uuid4().hex[:16])
     dataset.write_part(TRANSCRIPTS, name, call_table, {"teacher_id": tid})
     dataset.write_part(LABELS, name, label_table, {
         "teacher_id": tid, "contexts": len(batch), "llm_calls": call_table.num_rows,
-        "invalid_contexts": sum(not c.valid for c in batch)})
+        "invalid_contexts": sum(not c.valid for c in batch), **({"build": build} if build else {})})
+
+
+def warn_other_builds(dataset: Dataset, teacher_id: str, build: str | None) -> None:
+    """Say so when new labels of a teacher are about to come from another build than its stored ones."""
+    other = {b: n for b, n in builds(dataset.manifest, teacher_id).items() if b != build}
+    if build is None or not other:
+        return
+    said = "; ".join(f"{n} contexts by {b}" for b, n in sorted(other.items()))
+    log.warning("teacher %s: labelling on %s, where %s holds %s. Scores are the same to the bit on one build "
+                "and CPU, not across them (a near tie can flip): compare labels of one build, or relabel a "
+                "copy here (docs/results.md, \"Where labels differ\").", teacher_id, build, dataset.root, said)
 
 
 def teacher_from_manifest(dataset: Dataset, teacher_id: str) -> Teacher:
@@ -454,6 +474,7 @@ def teacher_from_manifest(dataset: Dataset, teacher_id: str) -> Teacher:
     if spec.teacher_id != teacher_id or backend.sha256 != spec.model_sha256:
         raise UserError(f"the model or settings behind teacher {teacher_id} are not the ones available now "
                         f"({backend.name}); new labels would not match (use --no-refresh).")
+    warn_other_builds(dataset, teacher_id, getattr(backend, "build", None))
     family = resolve(dataset.manifest["env"]["id"]).family
     return Teacher(backend, template, spec, task_for(family, dataset.manifest["env"]["kwargs"]))
 
