@@ -355,9 +355,9 @@ def main() -> None:
             settings = {**stage(exp, env, "train"), **{k: v for k, v in m.items() if k != "label"}}
             uses_labels = settings.get("teacher") == "labels" or (settings.get("teacher") is None and
                                                                    settings.get("teacher_coef", 1.0) > 0)
-            # its exploratory episodes (avoid_failures), or where it has labels (only_labelled)
-            reads_data = uses_labels or settings.get("avoid_failures", False) or settings.get("only_labelled", False)
-            reads_labels = uses_labels or settings.get("only_labelled", False)
+            # its exploratory episodes (avoid_failures), or its situations (teach_only)
+            reads_data = uses_labels or settings.get("avoid_failures", False) or "teach_only" in settings
+            reads_labels = uses_labels or settings.get("teach_only") == "labelled"
             for seed in exp["seeds"]:
                 cfg = {"env": env, "out": str(runs / env / f"{slug(m['label'])}-s{seed}"), "seed": seed, "threads": 1,
                        "label": m["label"], "labels": str(path) if reads_data else None,

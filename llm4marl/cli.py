@@ -377,8 +377,9 @@ def sql(
 
   llm4marl train --env RedBlueDoors-6x6 --teacher oracle-local --out runs/ol   (a perfect teacher it can predict)
 
-  llm4marl train --labels data/rbd --teacher oracle-local --only-labelled --out runs/olc
-                                       (the same, only where the LLM has labels: its coverage, a perfect teacher)
+  llm4marl train --labels data/rbd --teacher oracle-local --teach-only labelled --out runs/olc
+                                       (the same, only where the LLM has labels: its coverage, a perfect teacher;
+                                        --teach-only visited:2000: the dataset's 2,000 most visited situations)
 
   llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
 
@@ -407,10 +408,10 @@ def train(
         help="Take out of the teacher, in each situation, the options that ended --labels' exploratory episodes "
              "in failure there (the env's word, not a teacher's; default: on for the LLM's labels, off for "
              "--teacher uniform/oracle, where it can be turned on).")] = None,
-    only_labelled: Annotated[bool, typer.Option(
-        "--only-labelled",
-        help="A control (--teacher uniform, oracle, oracle-local...) teaches only in the situations --labels has "
-             "labels for: the LLM's coverage with the control's choices (default: everywhere).")] = False,
+    teach_only: Annotated[str | None, typer.Option(
+        help="Keep a control (--teacher uniform, oracle, oracle-local...) to some situations of --labels: labelled "
+             "(those it has labels for: the LLM's coverage with the control's choices) | visited:N (its N most "
+             "visited; default: everywhere).")] = None,
     sharpen_where: Annotated[str | None, typer.Option(
         help="Where --teacher-temperature acts: everywhere (default) | failing-envs (all of the env if "
              "--avoid-failures took anything out of it, else nowhere) | failing-situations (only where it "
@@ -487,7 +488,7 @@ def train(
             raise UserError(f"cannot read --config {config}: {e}") from None
     flags = {"env": env, "out": out, "labels": labels, "teacher": teacher, "teacher_coef": teacher_coef,
              "teacher_temperature": teacher_temperature, "avoid_failures": avoid_failures,
-             "sharpen_where": sharpen_where, "only_labelled": only_labelled or None,
+             "sharpen_where": sharpen_where, "teach_only": teach_only,
              "anneal_steps": anneal_steps, "total_steps": total_steps, "num_envs": num_envs, "seed": seed,
              "actor": actor, "hidden": hidden, "epochs": epochs, "minibatches": minibatches,
              "entropy_coef": entropy_coef, "lr": lr, "anneal_lr": anneal_lr, "target_kl": target_kl,

@@ -13,10 +13,11 @@ from typer.testing import CliRunner
 from llm4marl.cli import app
 from llm4marl.datasets.store import Dataset
 from llm4marl.distill.config import check
-from llm4marl.distill.teacher import AUTO_TEMPERATURE, TeacherPolicy, avoid, sharpen
+from llm4marl.distill.teacher import AUTO_TEMPERATURE, TeacherPolicy, avoid, load_labels, sharpen, teach_only
 from llm4marl.distill.train import TrainConfig, Trainer, with_teacher_settings
 from llm4marl.envs import make
 from llm4marl.errors import UserError
+from llm4marl.pipeline.label import distinct_contexts
 from llm4marl.pipeline.outcomes import failing_options
 from llm4marl.pipeline.situation import SituationTracker
 
@@ -137,9 +138,11 @@ def test_by_default_the_llm_is_filtered_and_sharpened_only_where_the_data_shows_
     assert not old.avoid_failures and old.teacher_temperature == 1.0  # a run of before 2026-12-21 loads as it ran
 
 
-def test_only_labelled_keeps_a_control_to_the_situations_the_labels_cover(labelled: Path, tmp_path: Path):
-    """--only-labelled: the chooser teaches exactly where the LLM has a label (its coverage, its own choices),
-    so a training run's label hit rate is the LLM's and nothing is taught elsewhere."""
+def test_teach_only_keeps_a_control_to_the_situations_the_labels_cover_or_the_most_visited(
+        labelled: Path, tmp_path: Path):
+    """--teach-only labelled: the chooser teaches exactly where the LLM has a label (its coverage, its own
+    choices), so a run's label hit rate is the LLM's; visited:N keeps it to the dataset's N most visited
+    situations (all of them labelled here: the same as labelled when N covers them, less when not)."""
     env = make("RedBlueDoors-6x6")
     tracker = SituationTracker(env, oracle="local")
     tracker.reset(env.reset(seed=0)[0])
@@ -149,19 +152,31 @@ def test_only_labelled_keeps_a_control_to_the_situations_the_labels_cover(labell
     assert only.distribution(tracker, 1) is None and only.option_probs(tracker, 1) is None
     assert TeacherPolicy("oracle-local").distribution(tracker, 1) is not None
     assert TeacherPolicy("oracle-local", where=frozenset()).distribution(tracker, 0) is None  # no cache across
+    n = len(distinct_contexts(Dataset.open(labelled)))
+    assert teach_only(labelled, f"visited:{n}", None) == teach_only(labelled, "labelled", load_labels(
+        labelled, "RedBlueDoors-6x6-v1", {}))  # the fixture's labels cover every situation
+    assert len(teach_only(labelled, "visited:1", None)) == 2  # one situation, both agents
 
-    def run(**kw: object) -> dict:
-        cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / str(len(kw)), labels=labelled, total_steps=256,
+    def run(name: str, **kw: object) -> dict:
+        cfg = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / name, labels=labelled, total_steps=256,
                           num_envs=2, rollout_steps=64, epochs=1, refresh=False, **kw)
         return Trainer(cfg).iteration()
 
-    llm = run()
-    chooser = run(teacher="oracle-local")
-    covered = run(teacher="oracle-local", only_labelled=True)
+    llm = run("llm")
+    chooser = run("chooser", teacher="oracle-local")
+    covered = run("covered", teacher="oracle-local", teach_only="labelled")
+    top = run("top", teacher="oracle-local", teach_only="visited:1")
     assert chooser["label_hit_rate"] == 1.0
     assert 0 < covered["label_hit_rate"] < 1.0
     assert covered["label_hit_rate"] == llm["label_hit_rate"]  # one seed: the same first batch of situations
-    with pytest.raises(UserError, match="--only-labelled"):
-        check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), teacher="oracle-local", only_labelled=True))
-    with pytest.raises(UserError, match="--only-labelled"):
-        check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), labels=labelled, only_labelled=True))
+    assert top["label_hit_rate"] < covered["label_hit_rate"]
+    for bad, why in ((dict(teacher="oracle-local", teach_only="labelled"), "--teach-only keeps"),
+                     (dict(labels=labelled, teach_only="labelled"), "--teach-only keeps"),
+                     (dict(labels=labelled, teacher="uniform", teach_only="visited:0"), "unknown --teach-only"),
+                     (dict(labels=labelled, teacher="uniform", teach_only="most"), "unknown --teach-only")):
+        with pytest.raises(UserError, match=why):
+            check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), **bad))
+    legacy = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "l", labels=labelled, teacher="oracle-local",
+                         teach_only="labelled").to_json()
+    del legacy["teach_only"]
+    assert TrainConfig.from_json({**legacy, "only_labelled": True}).teach_only == "labelled"

@@ -9,7 +9,7 @@ from typing import Any
 
 from llm4marl.distill.actors import ACTORS
 from llm4marl.distill.schedules import SCHEDULES
-from llm4marl.distill.teacher import SHARPEN_WHERE, parse_teacher
+from llm4marl.distill.teacher import SHARPEN_WHERE, parse_teach_only, parse_teacher
 from llm4marl.envs import resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.teacher import AGGREGATES
@@ -31,8 +31,9 @@ class TrainConfig:
     #                                   out of the env's data, else 1 (resolved by Trainer, recorded) [S]
     avoid_failures: bool | None = None  # drop options that ended --labels' exploratory episodes in failure there;
     #                                   None: on for the LLM's labels, off for the controls (uniform, oracle) [S]
-    only_labelled: bool = False       # a control (uniform, oracle...) teaches only in the situations --labels holds
-    #                                   labels for: the LLM's coverage with the control's choices [O]
+    teach_only: str | None = None     # a control (uniform, oracle...) teaches only in: "labelled", the situations
+    #                                   --labels has labels for (the LLM's coverage, the control's choices);
+    #                                   "visited:N", --labels' N most visited situations; None: everywhere [O]
     sharpen_where: str = "everywhere" # where teacher_temperature acts: everywhere | failing-envs (all of an env
     #                                   where avoid_failures took something out) | failing-situations [O]
     anneal_steps: int | None = None   # env steps over which lambda decays to 0; None: a tenth of total_steps [S]
@@ -131,6 +132,8 @@ class TrainConfig:
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
         """A saved run's config (its config.json); settings it predates get the value it ran with."""
         known = {f.name for f in fields(cls)}
+        if d.get("only_labelled"):  # its name for a few hours of 2026-12-22
+            d = {**d, "teach_only": "labelled"}
         d = {**_ADDED_LATER, **{k: v for k, v in d.items() if k in known}}
         d["out"] = Path(d["out"])
         d["labels"] = None if d.get("labels") is None else Path(d["labels"])
@@ -144,7 +147,7 @@ ADV_NORMS = ("batch", "return", "off")
 #: default: an old run must load as what it was).
 _ADDED_LATER: dict[str, Any] = {"actor": "view", "distill_epochs": 0, "adv_norm": "batch", "value_clip": True,
                                 "fused_input": False, "avoid_failures": False,
-                                "teacher_temperature": 1.0, "sharpen_where": "everywhere", "only_labelled": False}
+                                "teacher_temperature": 1.0, "sharpen_where": "everywhere"}
 
 
 def check(config: TrainConfig) -> None:
@@ -181,9 +184,11 @@ def check(config: TrainConfig) -> None:
     if config.avoid_failures and config.labels is None:
         raise UserError("--avoid-failures learns which options fail from a dataset's exploratory episodes: give "
                         "--labels DATA (with --teacher uniform or oracle too, the dataset is read for that alone).")
-    if config.only_labelled and (config.labels is None or config.teacher_kind in (None, "labels")):
-        raise UserError("--only-labelled lets a control (--teacher uniform, oracle, oracle-local...) teach only where "
-                        "--labels DATA has labels: give both (the LLM's labels teach only there anyway).")
+    if config.teach_only is not None:
+        parse_teach_only(config.teach_only)
+        if config.labels is None or config.teacher_kind in (None, "labels"):
+            raise UserError("--teach-only keeps a control (--teacher uniform, oracle, oracle-local...) to situations "
+                            "of --labels DATA: give both (the LLM's labels teach only where they are anyway).")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
     if config.teacher is not None:

@@ -19,8 +19,9 @@ in a situation, ``pipeline.outcomes``) those options get p_k = 0 there first and
 renormalised; a distribution with nothing else left is kept as it was. ``sharpen_where`` says where the
 temperature acts: ``everywhere``; ``failing-envs``: everywhere if the filter took anything out anywhere,
 else nowhere; ``failing-situations``: only where it took something out.
-With ``where`` (``train --only-labelled``: the (context, agent) pairs a labelled dataset holds) a control
-teaches there alone and nowhere else: the LLM's coverage with another teacher's choices.
+With ``where`` (``train --teach-only``: the (context, agent) pairs a labelled dataset holds, or those of
+its N most visited situations) a control teaches there alone: the LLM's coverage with another teacher's
+choices, or a coverage of one's choosing.
 """
 
 from __future__ import annotations
@@ -67,6 +68,29 @@ def parse_teacher(kind: str) -> tuple[str, float]:
             return source, p
     raise UserError(f"unknown --teacher {kind!r}; choose labels, uniform, oracle, oracle-local, or oracle:P / "
                     f"oracle-local:P with P in [0, 1].")
+
+
+def parse_teach_only(text: str) -> tuple[str, int]:
+    """``"labelled"`` -> ("labelled", 0); ``"visited:2000"`` -> ("visited", 2000)."""
+    kind, _, value = text.partition(":")
+    if kind == "labelled" and not value:
+        return kind, 0
+    if kind == "visited" and value.isdigit() and int(value) > 0:
+        return kind, int(value)
+    raise UserError(f"unknown --teach-only {text!r}; choose labelled (where --labels has labels) or visited:N (its "
+                    "N most visited situations, N >= 1).")
+
+
+def teach_only(data: Path, text: str, table: LabelTable | None) -> frozenset[tuple[str, int]]:
+    """The (context_id, agent) pairs ``--teach-only text`` keeps a control to: ``table``'s (the labels of
+    ``data``), or every agent's in ``data``'s N most visited situations."""
+    from llm4marl.pipeline.label import distinct_contexts
+
+    kind, n = parse_teach_only(text)
+    if kind == "labelled":
+        return frozenset(table or {})
+    top = list(distinct_contexts(Dataset.open(data)).items())[:n]
+    return frozenset((cid, a) for cid, (texts, _) in top for a in range(len(texts)))
 
 
 class TeacherPolicy:

@@ -51,7 +51,7 @@ from llm4marl.distill.losses import (
 from llm4marl.distill.networks import N_ACTIONS, Critic, CriticInput, fuse
 from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
 from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
-from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, taught_as
+from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, taught_as, teach_only
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.collect import episode_seed
@@ -69,7 +69,7 @@ class TrainingDiverged(UserError):
 def with_dataset_env(config: TrainConfig) -> TrainConfig:
     """``config`` with the env kwargs of its labelled dataset filled in (and checked)."""
     if config.labels is None or (config.teacher_kind != "labels" and not config.avoid_failures
-                                 and not config.only_labelled):
+                                 and config.teach_only is None):
         return config
     kwargs = env_of_dataset(Dataset.open(config.labels), config.env, config.env_kwargs)
     return replace(config, env_kwargs=kwargs)
@@ -95,15 +95,18 @@ class Trainer:
         self.env_id = spec.id
         kind = config.teacher_kind
         table, text_version = None, 1
-        if (kind == "labels" or config.only_labelled) and config.labels is not None:
+        if (kind == "labels" or config.teach_only == "labelled") and config.labels is not None:
             table = load_labels(config.labels, spec.id, config.env_kwargs, config.teacher_id, config.aggregate)
             text_version = Dataset.open(config.labels).text_version
         config, vetoes = with_teacher_settings(config)
         if vetoes is not None:
             text_version = Dataset.open(config.labels).text_version
         self.config = config
-        where = frozenset(table) if config.only_labelled and table is not None else None
-        self.teacher = (TeacherPolicy(kind, None if where is not None else table, text_version,
+        where = None
+        if config.teach_only is not None and config.labels is not None:
+            where, table = teach_only(config.labels, config.teach_only, table), None
+            text_version = Dataset.open(config.labels).text_version
+        self.teacher = (TeacherPolicy(kind, table, text_version,
                                       config.teacher_temperature, vetoes, config.sharpen_where, where)
                         if kind is not None and config.teacher_coef > 0 else None)
         self._refresher: _Refresher | None = None
@@ -677,7 +680,10 @@ def train(config: TrainConfig, resume: bool = False,
     while trainer.iteration_done < total_iterations:
         row = trainer.iteration()
         unlabelled_streak = unlabelled_streak + 1 if row["label_hit_rate"] == 0 else 0
-        if unlabelled_streak == 1:
+        if unlabelled_streak == 1 and config.teach_only is not None:
+            log.warning("iteration %d: no agent-step was in the situations --teach-only %s keeps the teacher to, so the "
+                        "KL term did nothing.", trainer.iteration_done, config.teach_only)
+        elif unlabelled_streak == 1:
             log.warning(
                 "iteration %d: no agent-step had a label (label hit rate 0), so the KL term did nothing: the labels "
                 "in %s cover none of the situations met here%s.", trainer.iteration_done, config.labels,
