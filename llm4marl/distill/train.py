@@ -681,8 +681,8 @@ def train(config: TrainConfig, resume: bool = False,
         row = trainer.iteration()
         unlabelled_streak = unlabelled_streak + 1 if row["label_hit_rate"] == 0 else 0
         if unlabelled_streak == 1 and config.teach_only is not None:
-            log.warning("iteration %d: no agent-step was in the situations --teach-only %s keeps the teacher to, so the "
-                        "KL term did nothing.", trainer.iteration_done, config.teach_only)
+            log.warning("iteration %d: no agent-step was in the situations --teach-only %s keeps the teacher to, so "
+                        "the KL term did nothing.", trainer.iteration_done, config.teach_only)
         elif unlabelled_streak == 1:
             log.warning(
                 "iteration %d: no agent-step had a label (label hit rate 0), so the KL term did nothing: the labels "
