@@ -259,6 +259,29 @@ def test_bad_inputs(labelled, tmp_path: Path):
         train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "z", total_steps=64, **TINY))
 
 
+def test_a_run_folder_has_one_trainer_at_a_time(tmp_path: Path):
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    train(TrainConfig(env="RedBlueDoors-6x6", out=run, total_steps=64, **TINY))
+    holder = subprocess.Popen(  # another process training this folder, as far as the lock can tell
+        [sys.executable, "-c", "import sys, time; from pathlib import Path; from llm4marl.distill.runs import "
+         "training_lock\nwith training_lock(Path(sys.argv[1])):\n print('held', flush=True); time.sleep(60)", str(run)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        before = (run / "checkpoint-latest.pt").read_bytes()
+        with pytest.raises(UserError, match=rf"{run} is being trained right now \(host .*, pid {holder.pid}, since "):
+            train(TrainConfig(env="-", out=run, total_steps=64 * 2), resume=True)
+        assert (run / "checkpoint-latest.pt").read_bytes() == before
+    finally:
+        holder.kill()  # dies without releasing anything: the kernel drops its lock
+        holder.wait()
+    assert f"pid {holder.pid}" in (run / ".train.lock").read_text()  # its note is left, and means nothing now
+    assert train(TrainConfig(env="-", out=run, total_steps=64 * 2), resume=True).iterations == 2
+
+
 def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatch):
     import llm4marl.distill.train as module
 

@@ -7,6 +7,7 @@
       checkpoint-best.pt      the same, at the best periodic greedy evaluation
       envs-latest.json        each env's episode so far (resuming replays it)
       eval.json               what ``llm4marl eval RUN`` measured
+      .train.lock             held while a ``train`` writes here: who it is (host, pid, since when)
 
 Run folders are shared (tarred, copied, downloaded), so a checkpoint is data, never code: it holds
 only tensors and plain Python values (dicts, lists, numbers, strings) and is read with
@@ -14,13 +15,23 @@ only tensors and plain Python values (dicts, lists, numbers, strings) and is rea
 objects -- a pickle payload that would run a command when unpickled -- is refused with one line,
 before anything in it runs. Checkpoints written by earlier llm4marl versions hold only such values
 and load unchanged.
+
+One run folder has one writer at a time: ``train`` holds ``.train.lock`` (an exclusive ``flock``, which
+the kernel drops when the process dies, so a crashed trainer never leaves a folder locked) and a
+second trainer of the same folder is refused with the first one's host and pid.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import pickle
+import socket
+import time
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +43,7 @@ from llm4marl.errors import UserError
 CONFIG, METRICS, LATEST, BEST = "config.json", "metrics.parquet", "checkpoint-latest.pt", "checkpoint-best.pt"
 STATE = "envs-latest.json"
 EVAL_FILE = "eval.json"
+TRAIN_LOCK = ".train.lock"
 CHECKPOINTS = {"latest": LATEST, "best": BEST}
 
 
@@ -39,6 +51,34 @@ def checkpoint_path(run: Path, which: str = "latest") -> Path:
     if which not in CHECKPOINTS:
         raise UserError(f"--checkpoint must be latest or best, not {which!r}.")
     return run / CHECKPOINTS[which]
+
+
+@contextlib.contextmanager
+def training_lock(run: Path) -> Iterator[None]:
+    """Hold ``run`` for one trainer; raise a :class:`UserError` naming the holder if another has it."""
+    try:
+        handle = open(run / TRAIN_LOCK, "a+")  # noqa: SIM115 -- held for the whole block
+    except OSError as e:
+        raise UserError(f"cannot write in {run} ({e.strerror}).") from None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "another process"
+            raise UserError(
+                f"{run} is being trained right now ({holder}): two trainers of one run folder would overwrite "
+                "each other's checkpoints. Wait for it to end or stop it, then --resume; or train into another --out."
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"host {socket.gethostname()}, pid {os.getpid()}, since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S', time.localtime())}\n")
+        handle.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:

@@ -50,7 +50,16 @@ from llm4marl.distill.losses import (
 )
 from llm4marl.distill.networks import N_ACTIONS, Critic, CriticInput, fuse
 from llm4marl.distill.rollout import ActorPolicy, play, teacher_policy
-from llm4marl.distill.runs import BEST, CONFIG, LATEST, METRICS, STATE, load_checkpoint, save_checkpoint
+from llm4marl.distill.runs import (
+    BEST,
+    CONFIG,
+    LATEST,
+    METRICS,
+    STATE,
+    load_checkpoint,
+    save_checkpoint,
+    training_lock,
+)
 from llm4marl.distill.teacher import TeacherPolicy, env_of_dataset, load_labels, taught_as, teach_only
 from llm4marl.envs import make, resolve
 from llm4marl.errors import UserError
@@ -665,6 +674,17 @@ def train(config: TrainConfig, resume: bool = False,
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create {out} ({e.strerror}).") from None
+    with training_lock(out):
+        if not resume and (out / LATEST).exists():  # another trainer began and ended here meanwhile
+            raise UserError(f"{out} already holds a training run: resume it with --resume {out}, "
+                            "or use another --out.")
+        rows = _train_loop(trainer, out, resume, on_iteration)
+    return TrainResult(out, trainer.iteration_done, trainer.env_steps, rows, time.perf_counter() - started)
+
+
+def _train_loop(trainer: Trainer, out: Path, resume: bool,
+                on_iteration: Callable[[dict[str, float], int], None] | None) -> list[dict[str, float]]:
+    """Train ``trainer`` into ``out`` (held by this process) up to its budget; the metrics rows."""
     rows: list[dict[str, float]] = []
     if resume:
         trainer.load(out)
@@ -701,4 +721,4 @@ def train(config: TrainConfig, resume: bool = False,
             trainer.save(out / BEST)
         if on_iteration is not None:
             on_iteration(row, total_iterations)
-    return TrainResult(out, trainer.iteration_done, trainer.env_steps, rows, time.perf_counter() - started)
+    return rows
