@@ -379,7 +379,8 @@ def sql(
 
   llm4marl train --labels data/rbd --teacher oracle-local --teach-only labelled --out runs/olc
                                        (the same, only where the LLM has labels: its coverage, a perfect teacher;
-                                        --teach-only visited:2000: the dataset's 2,000 most visited situations)
+                                        --teach-only visited:2000: the dataset's 2,000 most visited situations;
+                                        it grows as a refresh would label, unless --no-refresh)
 
   llm4marl train --resume runs/llm --total-steps 1000000                       (continue, or extend)
 
@@ -411,7 +412,9 @@ def train(
     teach_only: Annotated[str | None, typer.Option(
         help="Keep a control (--teacher uniform, oracle, oracle-local...) to some situations of --labels: labelled "
              "(those it has labels for: the LLM's coverage with the control's choices) | visited:N (its N most "
-             "visited; default: everywhere).")] = None,
+             "visited; default: everywhere). With --refresh (the default) the situations a refresh would "
+             "label join them as training goes, as many per iteration (--refresh-contexts), at no cost: "
+             "--no-refresh keeps them fixed.")] = None,
     sharpen_where: Annotated[str | None, typer.Option(
         help="Where --teacher-temperature acts: everywhere (default) | failing-envs (all of the env if "
              "--avoid-failures took anything out of it, else nowhere) | failing-situations (only where it "
@@ -463,6 +466,9 @@ def train(
              "reproduces runs made before 2026-12-20 to the digit.")] = None,
     refresh: Annotated[bool | None, typer.Option(
         "--refresh/--no-refresh", help="Label situations the store lacks during training (default: on).")] = None,
+    refresh_contexts: Annotated[int | None, typer.Option(
+        help="With --refresh: the most situations labelled per iteration, most missed first (default: 16).")
+    ] = None,
     aggregate: Annotated[str | None, typer.Option(
         help="The labels' debate rounds: last | mean | first (= no debate); default: the label run's.")] = None,
     label: Annotated[str | None, typer.Option(help="The run's group name in reports (default: e.g. MAPPO+labels).")
@@ -495,7 +501,8 @@ def train(
              "threads": threads, "fused_input": fused_input, "value_clip": value_clip, "adv_norm": adv_norm,
              "schedule": schedule,
              "distill_epochs": distill_epochs,
-             "advisor": advisor, "jump_start": jump_start, "refresh": refresh, "aggregate": aggregate, "label": label}
+             "advisor": advisor, "jump_start": jump_start, "refresh": refresh,
+             "refresh_contexts": refresh_contexts, "aggregate": aggregate, "label": label}
     if no_adv_norm:
         flags["adv_norm"] = "off"
     settings.update({k: v for k, v in flags.items() if v is not None})

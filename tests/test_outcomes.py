@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import duckdb
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
@@ -14,7 +15,7 @@ from llm4marl.cli import app
 from llm4marl.datasets.store import Dataset
 from llm4marl.distill.config import check
 from llm4marl.distill.teacher import AUTO_TEMPERATURE, TeacherPolicy, avoid, load_labels, sharpen, teach_only
-from llm4marl.distill.train import TrainConfig, Trainer, with_teacher_settings
+from llm4marl.distill.train import TrainConfig, Trainer, train, with_teacher_settings
 from llm4marl.envs import make
 from llm4marl.errors import UserError
 from llm4marl.pipeline.label import distinct_contexts
@@ -173,10 +174,32 @@ def test_teach_only_keeps_a_control_to_the_situations_the_labels_cover_or_the_mo
     for bad, why in ((dict(teacher="oracle-local", teach_only="labelled"), "--teach-only keeps"),
                      (dict(labels=labelled, teach_only="labelled"), "--teach-only keeps"),
                      (dict(labels=labelled, teacher="uniform", teach_only="visited:0"), "unknown --teach-only"),
-                     (dict(labels=labelled, teacher="uniform", teach_only="most"), "unknown --teach-only")):
+                     (dict(labels=labelled, teacher="uniform", teach_only="most"), "unknown --teach-only"),
+                     (dict(labels=labelled, refresh_contexts=-1), "--refresh-contexts must be >= 0")):
         with pytest.raises(UserError, match=why):
             check(TrainConfig(env="RedBlueDoors-6x6", out=Path("x"), **bad))
     legacy = TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "l", labels=labelled, teacher="oracle-local",
                          teach_only="labelled").to_json()
     del legacy["teach_only"]
     assert TrainConfig.from_json({**legacy, "only_labelled": True}).teach_only == "labelled"
+
+
+def test_a_refresh_grows_a_kept_controls_reach_as_it_would_label(labelled: Path, tmp_path: Path):
+    """--teach-only with --refresh: between iterations the situations a refresh would label (the most missed,
+    refresh_contexts of them) join the control's, every agent of each; the first batch is the kept one's, later
+    ones are taught more often; and the reach is checkpointed, so a resumed run equals an uninterrupted one."""
+    base = dict(env="RedBlueDoors-6x6", labels=labelled, teacher="oracle-local", teach_only="visited:1", num_envs=2,
+                rollout_steps=64, epochs=1, eval_every=10, eval_episodes=1, refresh_contexts=3, anneal_steps=10_000)
+    kept = train(TrainConfig(out=tmp_path / "kept", total_steps=3 * 128, refresh=False, **base)).metrics
+    grown = train(TrainConfig(out=tmp_path / "grown", total_steps=3 * 128, refresh=True, **base)).metrics
+    assert [r["new_labels"] for r in kept] == [0, 0, 0]
+    reached = [r["new_labels"] for r in grown]  # situations reached (nothing is written to the store): at most 3,
+    assert reached[0] == 3 and all(0 < n <= 3 for n in reached)  # fewer when fewer were missed
+    assert grown[0]["label_hit_rate"] == kept[0]["label_hit_rate"]
+    assert grown[1]["label_hit_rate"] > kept[1]["label_hit_rate"]
+    assert grown[2]["label_hit_rate"] > kept[2]["label_hit_rate"]
+    train(TrainConfig(out=tmp_path / "half", total_steps=2 * 128, refresh=True, **base))
+    train(TrainConfig(env="-", out=tmp_path / "half", total_steps=3 * 128), resume=True)
+    same = ("label_hit_rate", "kl_to_teacher", "policy_loss", "new_labels", "entropy")
+    assert [[pq.read_table(tmp_path / run / "metrics.parquet")[k].to_pylist() for k in same]
+            for run in ("half", "grown")] == [[[float(r[k]) for r in grown] for k in same]] * 2

@@ -85,7 +85,8 @@ class TrainConfig:
     eval_episodes: int = 20           # fixed seeds [O]
     teacher_id: str | None = None     # which teacher of the labelled dataset (when it holds several)
     aggregate: str | None = None      # its debate rounds: last | mean | first (= no debate); None: the label run's
-    refresh: bool = True              # label situations the store lacks, with the store's own teacher
+    refresh: bool = True              # label situations the store lacks, with the store's own teacher; for a
+    #                                   teach_only control: let those a refresh would label join its reach
     refresh_contexts: int = 16        # new situations labelled per iteration at most (most visited first) [O]
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     label: str | None = None          # the group this run belongs to in reports (default: algorithm + teacher)
@@ -191,6 +192,8 @@ def check(config: TrainConfig) -> None:
                             "of --labels DATA: give both (the LLM's labels teach only where they are anyway).")
     if config.teacher_coef < 0:
         raise UserError("--teacher-coef must be >= 0.")
+    if config.refresh_contexts < 0:
+        raise UserError(f"--refresh-contexts must be >= 0 (0: none labelled), not {config.refresh_contexts}.")
     if config.teacher is not None:
         parse_teacher(config.teacher)
     if config.aggregate is not None and config.aggregate not in AGGREGATES:

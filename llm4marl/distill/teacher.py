@@ -118,7 +118,7 @@ class TeacherPolicy:
             raise UserError(f"unknown --sharpen-where {sharpen_where!r}; choose {', '.join(SHARPEN_WHERE)}.")
         self.sharpen_where = sharpen_where
         #: (context_id, agent) pairs outside which this teacher says nothing; None: everywhere
-        self.where = where
+        self.where = None if where is None else set(where)  # a refresh's reach may grow it (train)
         self._coded: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def option_probs(self, tracker: SituationTracker, a: int) -> tuple[Sequence[str], Sequence[float]] | None:

@@ -118,10 +118,12 @@ class Trainer:
         self.teacher = (TeacherPolicy(kind, table, text_version,
                                       config.teacher_temperature, vetoes, config.sharpen_where, where)
                         if kind is not None and config.teacher_coef > 0 else None)
-        self._refresher: _Refresher | None = None
+        self._refresher: _Refresher | _Reach | None = None
         if self.teacher is not None and kind == "labels" and config.refresh and config.labels is not None:
             self._refresher = _Refresher(Dataset.open(config.labels), config.teacher_id, config.refresh_contexts,
                                          config.aggregate)
+        elif self.teacher is not None and self.teacher.where is not None and config.refresh:
+            self._refresher = _Reach(self.teacher.where, config.refresh_contexts)
         torch.set_num_threads(config.threads)  # the bits of every result depend on it (config.py)
         torch.manual_seed(config.seed)
         self.envs = [make(spec.id, **config.env_kwargs) for _ in range(config.num_envs)]
@@ -470,6 +472,8 @@ class Trainer:
             "actor_hidden": self.hidden,
             "config": self.config.to_json(),
         }
+        if isinstance(self._refresher, _Reach):
+            state["reached"] = [list(pair) for pair in self._refresher.reached]
         save_checkpoint(path, state)
 
     def save_envs(self, path: Path) -> None:
@@ -495,6 +499,8 @@ class Trainer:
             self.hidden = state["actor_hidden"]
         torch.set_rng_state(state["torch_rng"])
         self.iteration_done, self.env_steps = state["iteration"], state["env_steps"]
+        if isinstance(self._refresher, _Reach):
+            self._refresher.restore(state.get("reached", []))
         extra = json.loads((run / STATE).read_text())
         follow = self.teacher is not None or self.actor_input.needs_memory
         for e, (seed, actions) in enumerate(extra["history"]):
@@ -579,7 +585,51 @@ class _Chunks:
         return self.x.index_select(1, chunks), self.hidden.index_select(0, chunks), self.starts.index_select(1, chunks)
 
 
-class _Refresher:
+class _Misses:
+    """The situations an iteration met without a teacher there, counted in agent-steps; :meth:`take`
+    hands over the ``per_iteration`` most missed (ties by context id) and forgets the rest."""
+
+    def __init__(self, per_iteration: int) -> None:
+        self.per_iteration = per_iteration
+        self.pending: dict[str, tuple[int, list[str], list[tuple[str, ...]]]] = {}
+
+    def missed(self, tracker: SituationTracker) -> None:
+        seen, texts, options = self.pending.get(tracker.context_id, (0, list(tracker.texts), list(tracker.options)))
+        self.pending[tracker.context_id] = (seen + 1, texts, options)
+
+    def take(self) -> list[tuple[str, list[str], list[tuple[str, ...]]]]:
+        if self.per_iteration <= 0:
+            return []
+        ranked = sorted(self.pending.items(), key=lambda kv: (-kv[1][0], kv[0]))[: self.per_iteration]
+        self.pending = {}
+        return [(cid, texts, options) for cid, (_, texts, options) in ranked]
+
+
+class _Reach(_Misses):
+    """A refresh's reach for a control kept to some situations (``--teach-only`` with ``--refresh``): the
+    situations a refresh would label -- the same ones, as many per iteration -- join those the control
+    teaches, at no cost. With a perfect teacher's choices it sizes what an LLM refresh has to cover."""
+
+    def __init__(self, where: set[tuple[str, int]], per_iteration: int) -> None:
+        super().__init__(per_iteration)
+        self.where = where
+        self.reached: list[tuple[str, int]] = []  # (context, agent), in the order they joined (checkpointed)
+
+    def refresh(self, table: dict) -> int:
+        taken = self.take()
+        for cid, texts, _ in taken:
+            pairs = [(cid, a) for a in range(len(texts))]
+            self.where.update(pairs)
+            self.reached.extend(pairs)
+        return len(taken)
+
+    def restore(self, reached: list) -> None:
+        """Resume: the situations reached before."""
+        self.reached = [(str(cid), int(a)) for cid, a in reached]
+        self.where.update(self.reached)
+
+
+class _Refresher(_Misses):
     """Labels, between iterations, the situations training met that the store lacks: by the very
     teacher the store was made with, appended to the store as new parts (the next run starts with
     them). Until then those steps have no KL term."""
@@ -587,17 +637,12 @@ class _Refresher:
     def __init__(self, store: Dataset, teacher_id: str | None, per_iteration: int, how: str | None = None) -> None:
         from llm4marl.pipeline.label import resolve_teacher_id
 
+        super().__init__(per_iteration)
         self.store = store
         self.teacher_id = resolve_teacher_id(store, teacher_id)
-        self.per_iteration = per_iteration
         self.how = how or store.manifest["teachers"][self.teacher_id].get("aggregate", "last")
-        self.pending: dict[str, tuple[int, list[str], list[tuple[str, ...]]]] = {}
         self._teacher = None  # the LLM, loaded at the first refresh
         self.read: set[str] = set()  # label parts brought into the table (all again at the first refresh)
-
-    def missed(self, tracker: SituationTracker) -> None:
-        seen, texts, options = self.pending.get(tracker.context_id, (0, list(tracker.texts), list(tracker.options)))
-        self.pending[tracker.context_id] = (seen + 1, texts, options)
 
     def refresh(self, table: dict) -> int:
         """Label the most missed situations, then bring into ``table`` every label part of the
@@ -610,14 +655,13 @@ class _Refresher:
             teacher_parts,
         )
 
-        if not self.pending or self.per_iteration <= 0:
+        taken = self.take()
+        if not taken:
             return 0
-        ranked = sorted(self.pending.items(), key=lambda kv: (-kv[1][0], kv[0]))[: self.per_iteration]
-        self.pending = {}
         if self._teacher is None:
             self._teacher = teacher_from_manifest(self.store, self.teacher_id)
             remember_stored(self.store, self._teacher)
-        run = label_contexts(self.store, self._teacher, [(cid, texts, opts) for cid, (_, texts, opts) in ranked])
+        run = label_contexts(self.store, self._teacher, taken)
         new = [p for p in teacher_parts(self.store, self.teacher_id) if p.name not in self.read]
         self.read.update(p.name for p in new)
         table.update(read_distributions(new, self.how))
