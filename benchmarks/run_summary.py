@@ -15,15 +15,15 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
+from llm4marl.datasets.files import read_parquet
 from llm4marl.distill.metrics import smooth, steps_to
 from llm4marl.distill.report import end_success
 from llm4marl.distill.runs import EVAL_FILE, METRICS
 
 
 def summary(run: Path, after: float) -> dict[str, float]:
-    t = pq.read_table(run / METRICS).to_pydict()
+    t = read_parquet(run / METRICS).to_pydict()  # whole, while a trainer rewrites it
     x = np.asarray(t["env_steps"], dtype=np.float64)
     s = np.asarray(t["success_rate"], dtype=np.float64)
     e = np.asarray(t["episodes"], dtype=np.float64)

@@ -282,6 +282,40 @@ def test_a_run_folder_has_one_trainer_at_a_time(tmp_path: Path):
     assert train(TrainConfig(env="-", out=run, total_steps=64 * 2), resume=True).iterations == 2
 
 
+def test_a_live_runs_metrics_are_read_whole(tmp_path: Path):
+    """`report` or a progress check reading metrics.parquet while a trainer replaces it: pyarrow's
+    read_table(path) opens the path twice and tore ~1 read in 10 this way (measured); read_metrics never."""
+    import threading
+    import time
+
+    import pyarrow as pa
+
+    from llm4marl.datasets.files import atomic_write_parquet
+    from llm4marl.distill.runs import read_metrics
+
+    assert read_metrics(tmp_path) == []
+    path, stop = tmp_path / METRICS, threading.Event()
+    atomic_write_parquet(path, pa.table({"iteration": [1.0]}))
+
+    def trainer() -> None:
+        n = 1
+        while not stop.is_set():
+            n += 1
+            atomic_write_parquet(path, pa.table({"iteration": [float(i) for i in range(1, n + 1)]}))
+
+    thread = threading.Thread(target=trainer)
+    thread.start()
+    try:
+        reads, end = [], time.monotonic() + 1.5
+        while time.monotonic() < end:
+            reads.append([r["iteration"] for r in read_metrics(tmp_path)])
+    finally:
+        stop.set()
+        thread.join()
+    assert len(reads) > 100 and all(r == [float(i) for i in range(1, len(r) + 1)] for r in reads)
+    assert len({len(r) for r in reads}) > 10  # the file did change under the reads
+
+
 def test_nan_stops_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatch):
     import llm4marl.distill.train as module
 

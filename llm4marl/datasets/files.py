@@ -104,3 +104,11 @@ def atomic_write_parquet(path: Path, table: pa.Table, stats: dict[str, Any] | No
 
     atomic_write(path, write)
     return digest
+
+
+def read_parquet(path: Path) -> pa.Table:
+    """A Parquet file read in one go. ``pq.read_table(path)`` opens the path more than once, so a file
+    replaced meanwhile (:func:`atomic_write_parquet` of a live run's metrics) can be read torn; the
+    bytes read at once are one version or the other."""
+    return pq.read_table(pa.BufferReader(path.read_bytes()))
+

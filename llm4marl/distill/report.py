@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from llm4marl.datasets.files import atomic_write, atomic_write_bytes
 from llm4marl.distill import metrics as M
@@ -62,13 +61,13 @@ class Run:
 
 def load_run(path: Path) -> Run:
     from llm4marl.distill.evaluate import run_label
-    from llm4marl.distill.runs import CONFIG, EVAL_FILE, METRICS
+    from llm4marl.distill.runs import CONFIG, EVAL_FILE, read_metrics
 
     path = Path(path)
     evals = json.loads((path / EVAL_FILE).read_text())["results"] if (path / EVAL_FILE).is_file() else []
     if (path / CONFIG).is_file():
         config = json.loads((path / CONFIG).read_text())
-        rows = pq.read_table(path / METRICS).to_pylist() if (path / METRICS).is_file() else []
+        rows = read_metrics(path)
         return Run(path, resolve(config["env"]).id, run_label(config), config, rows, evals)
     if evals:
         return Run(path, evals[0]["env"], evals[0]["label"], None, [], evals)

@@ -37,7 +37,7 @@ from typing import Any
 
 import torch
 
-from llm4marl.datasets.files import atomic_write
+from llm4marl.datasets.files import atomic_write, read_parquet
 from llm4marl.errors import UserError
 
 CONFIG, METRICS, LATEST, BEST = "config.json", "metrics.parquet", "checkpoint-latest.pt", "checkpoint-best.pt"
@@ -108,6 +108,11 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     if not isinstance(state, dict) or "actor" not in state:
         raise UserError(f"{path} is not an llm4marl checkpoint (it holds no actor weights).")
     return state
+
+
+def read_metrics(run: Path) -> list[dict[str, Any]]:
+    """The run's metrics rows ([] before its first iteration), whole even while a trainer rewrites them."""
+    return read_parquet(run / METRICS).to_pylist() if (run / METRICS).is_file() else []
 
 
 def read_config(run: Path, need: str = LATEST) -> dict[str, Any]:

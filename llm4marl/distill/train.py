@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 from llm4marl.datasets.files import atomic_write_bytes, atomic_write_parquet
@@ -57,6 +56,7 @@ from llm4marl.distill.runs import (
     METRICS,
     STATE,
     load_checkpoint,
+    read_metrics,
     save_checkpoint,
     training_lock,
 )
@@ -732,7 +732,7 @@ def _train_loop(trainer: Trainer, out: Path, resume: bool,
     rows: list[dict[str, float]] = []
     if resume:
         trainer.load(out)
-        rows = pq.read_table(out / METRICS).to_pylist() if (out / METRICS).exists() else []
+        rows = read_metrics(out)
         rows = rows[: trainer.iteration_done]
     config = trainer.config  # with the labelled dataset's env kwargs
     atomic_write_bytes(out / CONFIG, (json.dumps(config.to_json(), indent=2) + "\n").encode())
