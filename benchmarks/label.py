@@ -12,6 +12,9 @@ With the embedded model, in one process:
   against each distinct prompt asked once (the default), alternately, with the calls each made;
 - HTTP: score mode through ``llm4marl serve`` (a separate process, the same threads) against
   in-process, per label, alternately (goal <= 1.3); ``--concurrency`` 1 against 4 on that server;
+- kept header: the same situations labelled with the template's header kept in the cache from one
+  prompt to the next (the default) and with every prompt evaluated from an empty cache, alternately,
+  on RedBlueDoors-6x6 and LockedHallway-4Rooms (longer texts), 2 rounds; their labels must be equal;
 - Ray: ``--ray local`` with 2 workers x 1 thread against in-process with 2 threads on the same
   situations of LockedHallway-2Rooms (many distinct prompts: RedBlueDoors' few make any job there
   mostly fixed cost), the whole job's throughput (goal >= 0.9); both again on a quarter of the
@@ -20,6 +23,7 @@ With the embedded model, in one process:
   shutdown, no work).
 
     python benchmarks/label.py [--contexts 12] [--reuse-contexts 60] [--no-http] [--no-ray | --only-ray]
+                               [--only-header [--header-contexts 40]]
 """
 
 from __future__ import annotations
@@ -105,6 +109,8 @@ def main() -> None:
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray figures")
     parser.add_argument("--only-ray", action="store_true", help="only the Ray figures")
     parser.add_argument("--ray-contexts", type=int, default=96, help="situations of the Ray comparison")
+    parser.add_argument("--only-header", action="store_true", help="only the kept-header figures")
+    parser.add_argument("--header-contexts", type=int, default=40, help="situations of the kept-header comparison")
     args = parser.parse_args()
     tmp = Path(tempfile.mkdtemp())
     base, hallway = tmp / "base", tmp / "hallway"
@@ -124,6 +130,9 @@ def main() -> None:
 
     if args.only_ray:
         ray_figures(args, run, hallway)
+        return
+    if args.only_header:
+        header_figures(args, run, backend, base, tmp)
         return
     ratios, per_label, raw_per_label, side_ratios = [], [], [], []
     for r in range(args.repeats):  # ours, raw, side by side, alternately: machine noise hits them alike
@@ -177,8 +186,32 @@ def main() -> None:
               f"{best[0]:.2f}x (runs: {', '.join(f'{h[0]:.2f}' for h in http)}; goal <= 1.3)")
         print(f"--concurrency 4  {best[3]:.3f} s per label against one server: {best[2] / best[3]:.2f}x the "
               f"throughput of 1 (runs: {', '.join(f'{h[2] / h[3]:.2f}' for h in http)})")
+    header_figures(args, run, backend, base, tmp)
     if not args.no_ray:
         ray_figures(args, run, hallway)
+
+
+def header_figures(args: argparse.Namespace, run: Callable[..., tuple[float, int, Path]], backend: LlamaCppBackend,
+                   base: Path, tmp: Path) -> None:
+    """Kept header (the default) against every prompt from an empty cache, alternately, per env."""
+    hall = tmp / "hall4"
+    collect(CollectConfig(env="LockedHallway-4Rooms", out=hall, episodes=10, policy="skills", seed=7))
+    for env, source in (("RedBlueDoors-6x6", base), ("LockedHallway-4Rooms", hall)):
+        runs = []
+        for r in range(args.repeats):
+            kept, n, kept_data = run(f"kept{env}{r}", source, rounds=2, limit=args.header_contexts)
+            backend.keep_header = False
+            try:
+                fresh, n_fresh, fresh_data = run(f"fresh{env}{r}", source, rounds=2, limit=args.header_contexts)
+            finally:
+                backend.keep_header = True
+            query = "select context_id, agent, round, probs from '{}/labels/*.parquet' order by all"
+            equal = duckdb.sql(query.format(kept_data)).fetchall() == duckdb.sql(query.format(fresh_data)).fetchall()
+            runs.append((fresh / kept, kept / n, fresh / n_fresh, equal, n))
+        best = max(runs)
+        print(f"kept header      {env}: {best[1]:.3f} s per label against {best[2]:.3f} from an empty cache, "
+              f"{best[0]:.2f}x faster ({best[4]} labels, 2 rounds; runs: {', '.join(f'{x[0]:.2f}' for x in runs)}); "
+              f"labels equal to the bit: {all(x[3] for x in runs)}")
 
 
 def ray_figures(args: argparse.Namespace, run: Callable[..., tuple[float, int, Path]], hallway: Path) -> None:

@@ -73,6 +73,64 @@ def test_batch_options_scores_side_by_side(llm, monkeypatch):
     assert np.max(np.abs(np.array(grouped.logprobs) - np.array(rollback.logprobs))) < 0.3
 
 
+def test_a_kept_header_is_decoded_once_and_changes_no_score(llm, monkeypatch):
+    """The template's fixed part (task and worked examples) is evaluated as a part of its own and its
+    cells kept: a prompt after another with the same header decodes only its own tokens, and every
+    score is the one-part evaluation's to the bit, whatever came before (another header, a
+    generation, options side by side, which never use the kept cells: there they would move)."""
+    import llm4marl.pipeline.backends as backends
+
+    template = load_template("kshot")
+    task = task_for("redbluedoors", {})
+    header = template.header(task)
+    assert header.startswith(task) and header.endswith("Observation: ") and "$" not in header
+    assert header.count("Action: {") == 4  # the four worked examples, nothing of the situation
+    options = ("explore", "go to red door", "open red door", "pick up blue key", "wait")
+    conts = [o + "}" for o in options]
+    p1 = template.render(task, "You are agent 1. Agent 1 sees a closed red door and agent 2, and holds nothing.",
+                         0, options)
+    p2 = template.render(task, "You are agent 2. Agent 2 sees a blue key, and holds nothing.", 1, options)
+    assert p1.startswith(header) and p2.startswith(header)
+    head, t1 = llm.tokenize(header), llm.tokenize(p1)
+    keep = next(i for i, (a, b) in enumerate(zip([*head, -1], t1, strict=False)) if a != b)
+    assert keep >= len(head) - 1 > 100
+
+    one_part = llm.score(p1, conts)
+    llm.score("Something else {", ["x}"])  # the cache holds no header
+    cold = llm.score(p1, conts, header=header)
+    assert cold.logprobs == one_part.logprobs and cold.evaluated_tokens == one_part.evaluated_tokens
+    llm.score(p2, conts, header=header)
+    warm = llm.score(p1, conts, header=header)
+    assert warm.logprobs == one_part.logprobs
+    assert warm.evaluated_tokens == one_part.evaluated_tokens - keep  # the header came from the cache
+    llm.score(p2, conts, header=task)  # another header in the cache
+    assert llm.score(p1, conts, header=header).logprobs == one_part.logprobs
+    llm.generate(p2, 2, 0.0, [0], ["}"])  # a generation clears the cache
+    assert llm.score(p1, conts, header=header).logprobs == one_part.logprobs
+    side = llm.score(p1, conts, batch_options=True)
+    assert llm.score(p1, conts, batch_options=True, header=header).logprobs == side.logprobs
+    assert llm.score(p1, conts, header=header).logprobs == one_part.logprobs
+
+    # a part of fewer than MIN_PART tokens would change the numbers (measured: up to 0.9 nats), so no split there
+    short = llm.tokenize(p1)[:keep + 3]
+    pair = [short, short + t1[keep + 3:keep + 4]]  # three tokens after the header, then one scored
+    whole = llm.prompt_logprobs(pair)[1]
+    assert llm.prompt_logprobs(pair, header=head)[1] == whole
+    monkeypatch.setattr(backends, "MIN_PART", 1)
+    assert llm.prompt_logprobs(pair, header=head)[1] != whole  # the guard is what keeps them equal
+
+
+def test_labels_do_not_depend_on_the_kept_header(tiny, tmp_path, llm, monkeypatch):
+    """A label run keeps the template's header cached across its situations; its labels are the
+    ones of a run that evaluates every prompt from an empty cache, to the bit."""
+    kept, fresh = _copy(tiny, tmp_path, "kept"), _copy(tiny, tmp_path, "fresh")
+    one = label(LabelConfig(data=kept, rounds=2), backend=llm)
+    monkeypatch.setattr(llm, "keep_header", False)
+    other = label(LabelConfig(data=fresh, rounds=2), backend=llm)
+    assert one.teacher_id == other.teacher_id and one.contexts_total > 3
+    assert _labels(kept) == _labels(fresh)
+
+
 def test_calibrated_scores_subtract_the_content_free_prompt(llm):
     """--calibrate: each option's (length-normalised) value minus its value on the same prompt with
     a content-free observation, before the softmax; the content-free prompt is scored once per
@@ -88,9 +146,9 @@ def test_calibrated_scores_subtract_the_content_free_prompt(llm):
         def __getattr__(self, name):
             return getattr(llm, name)
 
-        def score(self, prefix, continuations, batch_options=False):
+        def score(self, prefix, continuations, batch_options=False, header=""):
             calls.append(prefix)
-            return llm.score(prefix, continuations, batch_options)
+            return llm.score(prefix, continuations, batch_options, header)
 
     for free, calibrate in (("N/A", "na"), ("You are agent 1.", "premise")):
         spec = TeacherSpec(llm.name, llm.sha256, "kshot", template.sha256, rounds=1, length_norm=True,
@@ -127,9 +185,9 @@ def test_a_channel_template_scores_the_observation_after_each_option(llm):
         def __getattr__(self, name):
             return getattr(llm, name)
 
-        def score(self, prefix, continuations, batch_options=False):
+        def score(self, prefix, continuations, batch_options=False, header=""):
             calls.append(prefix)
-            return llm.score(prefix, continuations, batch_options)
+            return llm.score(prefix, continuations, batch_options, header)
 
     spec = TeacherSpec(llm.name, llm.sha256, template.name, template.sha256, rounds=1)
     teacher = Teacher(Counting(), template, spec, task)

@@ -43,7 +43,8 @@ class StandIn:
     def count_tokens(self, text: str) -> int:
         return len(text) // 4 + 1
 
-    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores:
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False,
+              header: str = "") -> Scores:
         logprobs = [-(zlib.crc32((prefix[-60:] + c).encode()) % 1000) / 300.0 for c in continuations]
         return Scores(logprobs, [len(c) // 4 + 1 for c in continuations], len(prefix) // 4, 0, 0.0)
 
@@ -130,9 +131,9 @@ from test_safety import StandIn
 from llm4marl.pipeline.label import LabelConfig, label
 
 class Slow(StandIn):
-    def score(self, prefix, continuations, batch_options=False):
+    def score(self, prefix, continuations, batch_options=False, header=""):
         time.sleep(0.05)
-        return super().score(prefix, continuations, batch_options)
+        return super().score(prefix, continuations, batch_options, header)
 
 r = label(LabelConfig(data=Path(sys.argv[1]), rounds=2, batch_contexts=4), backend=Slow())
 print(r.contexts_labelled, r.llm_calls)

@@ -9,6 +9,14 @@ In-process (:class:`LlamaCppBackend`) does both things the teacher needs:
   and all of them are decoded in one batch (one decode instead of one per option: faster, and a
   different batch shape, so scores differ from the rollback's by llama.cpp's batching noise, ~0.03
   nats median here: a teacher setting of its own).
+  A ``header`` (the template's fixed part: task and worked examples, what every prompt of a
+  teacher starts with) is a hint: the prompt is evaluated as the header's tokens and then the rest,
+  and the header's cache cells are kept from one call to the next, so a prompt that starts with the
+  same header decodes only its own tokens (~1.8x faster labels with kshot). It changes no score:
+  llama.cpp's CPU kernels give a token the same numbers whatever batch it is in as long as the
+  batch has at least 8 tokens (measured on every split point of LockedHallway and RedBlueDoors
+  prompts: identical from 8 tokens, up to 0.9 nats apart below), so the split is made only where
+  both parts have ``MIN_PART`` tokens and the prompt fits one batch, and a test checks the bits.
 - ``generate(prompt, ...)``: sampled or greedy replies, one per seed; the prompt is evaluated once
   and every reply is sampled from there with its own seeded generator.
 
@@ -44,6 +52,7 @@ from llm4marl.errors import UserError
 GGUF_MAGIC = b"GGUF"
 DEFAULT_N_CTX = 2048
 MAX_SEQUENCES = 64  # batch_options: options decoded side by side at most (more go in further batches)
+MIN_PART = 8  # tokens a batch needs for llama.cpp's CPU kernels to give a token the same numbers as in any other
 
 
 @dataclass(frozen=True)
@@ -73,7 +82,11 @@ class Backend(Protocol):
 
     def count_tokens(self, text: str) -> int: ...
 
-    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores: ...
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False,
+              header: str = "") -> Scores:
+        """``header``: the text every prompt of the caller starts with, a hint (the backend may keep
+        it cached); it must not change the scores."""
+        ...
 
     def generate(self, prompt: str, max_tokens: int, temperature: float, seeds: Sequence[int],
                  stop: Sequence[str]) -> list[Generation]: ...
@@ -158,6 +171,7 @@ class LlamaCppBackend:
     """A GGUF model in this process (not thread-safe: one per process or thread)."""
 
     can_score = True
+    keep_header = True  # score: keep a header's cells from call to call (module doc); False: always from empty
 
     def __init__(self, model_path: str | Path | None = None, n_ctx: int = DEFAULT_N_CTX,
                  n_threads: int | None = None, n_batch: int = 512) -> None:
@@ -187,6 +201,8 @@ class LlamaCppBackend:
         self._llama_cpp = llama_cpp
         self._batch = LlamaBatch(n_tokens=self.n_batch, embd=0, n_seq_max=1, verbose=False)
         self._sequences = False  # the context holds one sequence until batch_options first asks for more
+        self._kept: tuple[int, ...] = ()  # the header whose cells the cache holds (score with a header)
+        self._header_tokens: dict[str, list[int]] = {}
 
     # -- tokens -----------------------------------------------------------------------------------
     def tokenize(self, text: str) -> list[int]:
@@ -210,7 +226,7 @@ class LlamaCppBackend:
         params.kv_unified = True
         old, self.llm._ctx = self.llm._ctx, LlamaContext(model=self.llm._model, params=params, verbose=False)
         old.close()
-        self._sequences = True
+        self._sequences, self._kept = True, ()
 
     def _decode(self, tokens: Sequence[int], start: int, all_logits: bool) -> None:
         """Decode ``tokens`` at positions ``start...`` (in batches of n_batch); logits for every
@@ -242,31 +258,51 @@ class LlamaCppBackend:
     # llama.cpp's logits for a token depend (by up to ~0.1 nats) on how it was batched, so every call
     # evaluates its prompt from position 0 in the same batches: labels do not depend on what was
     # evaluated before (order, shards, resumes), only on the prompt.
-    def _prefill(self, tokens: Sequence[int]) -> np.ndarray:
-        """Evaluate ``tokens`` from an empty cache; the logits after the last one."""
-        self.llm._ctx.kv_cache_clear()
-        self._decode(tokens, 0, all_logits=False)
-        return self._logits(-1).copy()
+    def _prefill(self, tokens: Sequence[int], keep: int = 0) -> tuple[np.ndarray, int]:
+        """Evaluate ``tokens`` from an empty cache, the first ``keep`` of them (a header) as a part
+        of their own whose cells stay for the next call: when they are the ones the cache holds,
+        only the rest is decoded. Returns the logits after the last token and the tokens decoded."""
+        ctx, head = self.llm._ctx, tuple(tokens[:keep])
+        if keep and head == self._kept:
+            ctx.kv_cache_seq_rm(-1, keep, -1)  # back to the header, every sequence
+            decoded = 0
+        else:
+            ctx.kv_cache_clear()
+            self._kept, decoded = (), keep
+            if keep:
+                self._decode(head, 0, all_logits=False)
+                self._kept = head
+        self._decode(tokens[keep:], keep, all_logits=False)
+        return self._logits(-1).copy(), decoded + len(tokens) - keep
 
-    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores:
+    def header_tokens(self, header: str) -> list[int]:
+        if header not in self._header_tokens:
+            self._header_tokens[header] = self.tokenize(header) if header else []
+        return self._header_tokens[header]
+
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False,
+              header: str = "") -> Scores:
         """Exact log-likelihood of each continuation after ``prefix`` (see module doc)."""
         started = time.perf_counter()
         fulls = [self.tokenize(prefix + c) for c in continuations]
         # The prefix alone goes first: the shared part is what every prefix+continuation tokenisation
         # agrees on with it (a continuation may merge with the prefix's last characters, so never
         # trust len(tokenize(prefix))).
-        shared, logprobs, evaluated = self.prompt_logprobs([self.tokenize(prefix), *fulls], batch_options)
+        shared, logprobs, evaluated = self.prompt_logprobs([self.tokenize(prefix), *fulls], batch_options,
+                                                           self.header_tokens(header))
         sums = [float(sum(lp[shared:])) for lp in logprobs[1:]]
         return Scores(sums, [len(f) - shared for f in fulls], shared, evaluated, time.perf_counter() - started)
 
-    def prompt_logprobs(self, prompts: Sequence[Sequence[int]], batch_options: bool = False
-                        ) -> tuple[int, list[list[float]], int]:
+    def prompt_logprobs(self, prompts: Sequence[Sequence[int]], batch_options: bool = False,
+                        header: Sequence[int] = ()) -> tuple[int, list[list[float]], int]:
         """The log-probability of every token of each prompt after the part all share with the
         first (the prefix, when scoring; a lone prompt shares its first token): that part is
         evaluated once from an empty cache, then for each prompt the cache is rolled back to it and
         only its own tokens are decoded, in one batch (``batch_options``: every prompt's own tokens
-        as its own sequence over the shared cells, all in one batch). Returns (shared, per prompt a
-        list of len(prompt) values, NaN for the shared tokens, tokens decoded). Scoring and
+        as its own sequence over the shared cells, all in one batch). With ``header`` (tokens), the
+        shared part is evaluated as the tokens it has in common with the header, then the rest, and
+        the header's cells are reused when the cache holds them (module doc: the same numbers). Returns (shared, per
+        prompt a list of len(prompt) values, NaN for the shared tokens, tokens decoded). Scoring and
         ``llm4marl serve`` both go through here, so their numbers are the same to the bit."""
         shared = len(prompts[0]) if len(prompts) > 1 else 1  # one prompt: all of it but the first token
         for p in prompts[1:]:  # each of the others keeps at least one token of its own
@@ -278,10 +314,15 @@ class LlamaCppBackend:
         self._check_length(max(len(p) for p in prompts), "the prompt with its longest option")
         if batch_options:
             self._allow_sequences()
-        first = self._prefill(list(prompts[0][:shared]))
+        keep = 0  # the header's tokens the shared part starts with (module doc: where that changes no number)
+        if self.keep_header and not batch_options and shared <= self.n_batch:  # side by side: scores move
+            while keep < min(len(header), shared) and header[keep] == prompts[0][keep]:
+                keep += 1
+            if keep < MIN_PART or shared - keep < MIN_PART:
+                keep = 0
+        first, evaluated = self._prefill(list(prompts[0][:shared]), keep)
         if batch_options:
-            return self._side_by_side(prompts, shared, first)
-        evaluated = shared
+            return self._side_by_side(prompts, shared, first, evaluated)
         out = []
         for p in prompts:
             lp = [math.nan] * len(p)
@@ -297,7 +338,7 @@ class LlamaCppBackend:
             out.append(lp)
         return shared, out, evaluated
 
-    def _side_by_side(self, prompts: Sequence[Sequence[int]], shared: int, first: np.ndarray
+    def _side_by_side(self, prompts: Sequence[Sequence[int]], shared: int, first: np.ndarray, evaluated: int
                       ) -> tuple[int, list[list[float]], int]:
         """prompt_logprobs' batch_options path, the shared part in the cache as sequence 0: each
         prompt's own tokens but its last are sequence s (a copy of 0's cells, then its own), and
@@ -311,7 +352,6 @@ class LlamaCppBackend:
                 out[i][shared] = _log_softmax_at(first, p[shared])
                 if len(p) - shared > 1:
                     todo.append(i)
-        evaluated = shared
         ctx, batch = self.llm._ctx, self._batch.batch
         while todo:
             group, n = [], 0
@@ -354,7 +394,7 @@ class LlamaCppBackend:
         k = 0
         while k < min(len(base), len(full) - 1) and full[k] == base[k]:
             k += 1
-        first = self._prefill(full[:k])
+        first, _ = self._prefill(full[:k])
         total = _log_softmax_at(first, full[k])
         if len(full) - k > 1:
             self._decode(full[k:-1], k, all_logits=True)
@@ -370,7 +410,7 @@ class LlamaCppBackend:
         tokens = self.tokenize(prompt)
         n_prompt = len(tokens)
         self._check_length(n_prompt + max_tokens, "the prompt plus its reply")
-        first = self._prefill(tokens)
+        first, _ = self._prefill(tokens)
         eos = self.llm.token_eos()
         out = []
         for seed in seeds:
@@ -499,7 +539,8 @@ class OpenAIBackend:
         return len(text) // 3  # the server tokenises; a conservative estimate for length checks
 
     # -- scoring ----------------------------------------------------------------------------------
-    def _echo(self, prompts: list[str], batch_options: bool = False) -> list[tuple[list[str], list[float | None]]]:
+    def _echo(self, prompts: list[str], batch_options: bool = False, header: str = ""
+              ) -> list[tuple[list[str], list[float | None]]]:
         """Each prompt's tokens (as strings) and their log-probabilities, as the server echoes them."""
         payload: dict[str, Any] = {"model": self.model, "echo": True, "logprobs": 1, "temperature": 0.0,
                                    "max_tokens": 0 if self.lists else 1}  # llama-cpp-python reads 0 as "no limit"
@@ -509,6 +550,8 @@ class OpenAIBackend:
                                 f"the server at {self.base_url} ({self.model}) batches as it likes: label "
                                 "without it.")
             payload["llm4marl_batch_options"] = True
+        if header and self.ours:  # a hint only `llm4marl serve` takes (it keeps the header cached)
+            payload["llm4marl_header"] = header
         if self.lists:
             try:
                 choices = sorted(self._request("/completions", {**payload, "prompt": prompts})["choices"],
@@ -532,11 +575,12 @@ class OpenAIBackend:
                             f"{len(prompts)} prompts.")
         return [_prompt_part(text, choice, self.base_url) for text, choice in zip(prompts, choices, strict=True)]
 
-    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False) -> Scores:
+    def score(self, prefix: str, continuations: Sequence[str], batch_options: bool = False,
+              header: str = "") -> Scores:
         """Log-likelihood of each continuation after ``prefix`` from the server's prompt
         log-probabilities (see the class doc)."""
         started = time.perf_counter()
-        rows = self._echo([prefix, *(prefix + c for c in continuations)], batch_options)
+        rows = self._echo([prefix, *(prefix + c for c in continuations)], batch_options, header)
         base = rows[0][0]
         shared = len(base)
         for tokens, _ in rows[1:]:  # as LlamaCppBackend.prompt_logprobs, on the echoed token strings

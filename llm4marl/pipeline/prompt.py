@@ -78,6 +78,14 @@ class Template:
     source: str  # "builtin:kshot" or a file path
     direction: str = "direct"  # channel: the observation is scored after each option (module doc)
 
+    def header(self, task: str) -> str:
+        """The prompt's fixed part: all before its first placeholder but ``$task`` (for the built-in
+        templates the task and the worked examples), the same for every agent, situation and round."""
+        cut = "\0"
+        body = self.body.replace("$debate\n", "${debate}")
+        text = string.Template(body).substitute(task=task, **dict.fromkeys(PLACEHOLDERS - {"task"}, cut))
+        return text.split(cut, 1)[0]
+
     @property
     def lists_options(self) -> bool:
         return "$options" in self.body

@@ -16,7 +16,9 @@ What it speaks (what :class:`~llm4marl.pipeline.backends.OpenAIBackend` and vLLM
   evaluated as one scoring call: the part all share with the first prompt once, then each one's own
   tokens; the shared tokens' log-probabilities are ``null`` (the first token's always is, as in the
   OpenAI API); ``"llm4marl_batch_options": true`` decodes each prompt's own tokens side by side
-  in one batch, as ``label --batch-options`` does in-process. Without ``echo``: sampled
+  in one batch, as ``label --batch-options`` does in-process; ``"llm4marl_header": "..."`` (the
+  text the prompts start with, as every in-process teacher passes it) keeps that part cached from
+  one request to the next, which changes no number. Without ``echo``: sampled
   completions (``temperature``, ``seed``, ``stop``, ``max_tokens``); ``top_logprobs`` are not
   returned.
 
@@ -64,19 +66,22 @@ class CompletionServer:
             if body.get("echo"):
                 if max_tokens != 0:
                     raise _BadRequest("echo is served with max_tokens 0 only (prompt log-probabilities)")
+                header = body.get("llm4marl_header") or ""
+                if not isinstance(header, str):
+                    raise _BadRequest("llm4marl_header must be a string")
                 choices, n_prompt = self._echo(prompts, body.get("logprobs") is not None,
-                                               bool(body.get("llm4marl_batch_options")))
+                                               bool(body.get("llm4marl_batch_options")), header)
                 usage = {"prompt_tokens": n_prompt, "completion_tokens": 0, "total_tokens": n_prompt}
             else:
                 choices, usage = self._generate(prompts, body, max_tokens)
         return {"id": f"cmpl-{uuid.uuid4().hex}", "object": "text_completion", "created": int(time.time()),
                 "model": self.backend.name, "choices": choices, "usage": usage}
 
-    def _echo(self, prompts: list[str], with_logprobs: bool, batch_options: bool
+    def _echo(self, prompts: list[str], with_logprobs: bool, batch_options: bool, header: str = ""
               ) -> tuple[list[dict[str, Any]], int]:
         b = self.backend
         ids = [b.tokenize(p) for p in prompts]
-        _, values, _ = b.prompt_logprobs(ids, batch_options)
+        _, values, _ = b.prompt_logprobs(ids, batch_options, b.header_tokens(header))
         choices = []
         for i, (text, toks, lp) in enumerate(zip(prompts, ids, values, strict=True)):
             pieces = _pieces(b, toks[1:])  # the BOS is not echoed

@@ -203,6 +203,7 @@ class Teacher:
             raise UserError(f"score mode needs log-probabilities, which {backend.name} (an HTTP backend) does not "
                             "return; use --mode sample.")
         self.backend, self.template, self.spec, self.task = backend, template, spec, task
+        self.header = template.header(task)  # what every prompt starts with: the backend may keep it cached
         if spec.calibrate != "none" and template.reasoning_tokens:
             raise UserError(f"--calibrate needs a template without reasoning; {template.name} reasons first "
                             "(its content-free prompt would need reasoning of its own).")
@@ -246,7 +247,7 @@ class Teacher:
                 reasoning, n_reason, seconds = gen.text, gen.completion_tokens, gen.seconds
                 prompt += reasoning + template.answer_cue if gen.stopped else \
                     reasoning.rstrip() + "\n" + template.answer_line.replace("$agent", str(agent + 1))
-            scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=spec.batch_options)
+            scores = self._backend_score(prompt, [o + CLOSE for o in order])
             values = self._values(scores)
             if spec.calibrate != "none":
                 values = values - self._content_free(agent, order, debate)
@@ -256,6 +257,9 @@ class Teacher:
             calls.append(Call(agent, round_, prompt, reasoning, [float(v) for v in scores.logprobs],
                               scores.prompt_tokens, n_reason, seconds + scores.seconds, 0))
         return list(total / total.sum())
+
+    def _backend_score(self, prefix: str, continuations: list[str]) -> Scores:
+        return self.backend.score(prefix, continuations, batch_options=self.spec.batch_options, header=self.header)
 
     def _values(self, scores: Scores) -> np.ndarray:
         values = np.asarray(scores.logprobs, dtype=np.float64)
@@ -276,7 +280,7 @@ class Teacher:
         if key not in self._calibration:
             observation = "N/A" if self.spec.calibrate == "na" else f"You are agent {agent + 1}."
             prompt = self.prompt(observation, agent, order, debate)
-            scores = self.backend.score(prompt, [o + CLOSE for o in order], batch_options=self.spec.batch_options)
+            scores = self._backend_score(prompt, [o + CLOSE for o in order])
             self._calibration[key] = self._values(scores)
         return self._calibration[key]
 
@@ -291,12 +295,10 @@ class Teacher:
                  for o in order]
         cut = self.template.render(self.task, observation, agent, order, debate, "\0").index("\0")
         common = heads[0][:cut]  # the prompt before the option: the same for every option
-        joint = self.backend.score(common, [h[len(common):] + observation for h in heads],
-                                   batch_options=self.spec.batch_options)
+        joint = self._backend_score(common, [h[len(common):] + observation for h in heads])
         key = (agent, order, debate)
         if key not in self._priors:  # ends before the space that runs into the observation's first word
-            self._priors[key] = self.backend.score(common, [h[len(common):].rstrip() for h in heads],
-                                                   batch_options=self.spec.batch_options)
+            self._priors[key] = self._backend_score(common, [h[len(common):].rstrip() for h in heads])
         prior = self._priors[key]
         values = np.asarray(joint.logprobs, dtype=np.float64) - np.asarray(prior.logprobs, dtype=np.float64)
         if self.spec.length_norm:
