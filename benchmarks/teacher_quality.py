@@ -50,6 +50,8 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("4-shot text-v2 examples, length-normalised", str(PROMPTS / "kshot-v2.txt"), True, 1, {}),
     ("4-shot + a wait example (text-v2 examples without nearest facts), length-normalised",
      str(PROMPTS / "kshot-wait.txt"), True, 1, {}),
+    ("12-shot examples (kshot's four + eight written from the tasks), length-normalised",
+     str(PROMPTS / "kshot-12.txt"), True, 1, {}),
     ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
      {}),
     ("4-shot, noisy channel (the observation scored after each option)", str(PROMPTS / "kshot-channel.txt"), False,

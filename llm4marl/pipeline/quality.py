@@ -39,8 +39,11 @@ class Agreement:
 
 
 def oracle_targets(dataset: Dataset) -> dict[Key, Target]:
+    """The chooser's most frequent option per (context, agent); a tie goes to the option first in
+    alphabetical order (the rows are sorted: a grouping's come in any order)."""
     rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
-                          from read_parquet({dataset.sql_glob("observations")}) group by all""").fetchall()
+                          from read_parquet({dataset.sql_glob("observations")}) group by all
+                          order by all""").fetchall()
     counts: dict[Key, Counter[str]] = {}
     for cid, agent, option, n in rows:
         counts.setdefault((cid, agent), Counter())[option] += n
@@ -91,9 +94,11 @@ def step_agreement(teacher: Mapping[Key, tuple[Sequence[str], Sequence[float]]],
     """Per agent-step top-1 agreement with the chooser over a dataset's observations (each row its
     own ``oracle_option``, or with ``targets`` its (context, agent)'s target, e.g. ``local_targets``),
     over the rows the teacher has a distribution for: how often the teacher's favourite is what the
-    chooser did in the situations the data holds."""
+    chooser did in the situations the data holds. Summed in a fixed order (a grouping's rows come
+    in any order, and a float sum depends on it: two calls differed in the last bit)."""
     rows = duckdb.sql(f"""select context_id, agent, oracle_option, count(*)
-                          from read_parquet({dataset.sql_glob("observations")}) group by all""").fetchall()
+                          from read_parquet({dataset.sql_glob("observations")}) group by all
+                          order by all""").fetchall()
     top1 = p_sum = 0.0
     n = 0
     for cid, agent, target, count in rows:
