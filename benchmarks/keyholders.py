@@ -1,0 +1,123 @@
+"""Benchmark: what does a template tell an agent that holds a key and knows that key's door is locked?
+
+The LLM's failure on LockedHallway-4Rooms (docs/results.md, "the LLM with a refresh's reach"): where the
+agent holds a key and its text names that key's door locked, the chooser opens the door; the default
+kshot template says "drop the key" in most such labels. This labels those agent texts, and only those,
+with each template (round 1, no debate) and reports, per template, the share whose top option opens
+the agent's door / drops its key / explores / is something else, the mean probability of opening the
+door and of dropping the key, and the top-1 agreement with the scripted chooser on the same pairs.
+
+    python benchmarks/keyholders.py [--env LockedHallway-4Rooms] [--seed 3000] [--episodes 100]
+        [--situations 60] [--prompts kshot benchmarks/prompts/kshot-open-last.txt ...] [--out keyholders.json]
+
+The situations come from a fresh exploratory dataset (skills policy, ``--seed``), the most visited first,
+an agent text kept once (the same text is the same prompt). Each pair is scored with its own agent's
+prompt; the other agents of the joint situation are not labelled (round 1 does not read them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+from llm4marl.datasets.store import Dataset
+from llm4marl.envs import resolve
+from llm4marl.pipeline.backends import LlamaCppBackend
+from llm4marl.pipeline.collect import CollectConfig, collect
+from llm4marl.pipeline.label import LabelConfig, distinct_contexts, make_spec
+from llm4marl.pipeline.prompt import load_template, task_for
+from llm4marl.pipeline.quality import oracle_targets
+from llm4marl.pipeline.teacher import Ask, Teacher
+
+PROMPTS = Path(__file__).parent / "prompts"
+DEFAULT_PROMPTS = ("kshot", str(PROMPTS / "kshot-open-last.txt"), str(PROMPTS / "kshot-wait.txt"),
+                   "kshot-lockedhallway")
+HOLDS = re.compile(r"holds an? (\w+) key")
+
+
+def key_holder(text: str) -> str | None:
+    """The colour of the key the agent holds when its text also names that colour's door locked."""
+    held = HOLDS.search(text)
+    if held and re.search(rf"\blocked {held.group(1)} door", text):
+        return held.group(1)
+    return None
+
+
+def kind(option: str, colour: str) -> str:
+    if option == f"open {colour} door":
+        return "open its door"
+    if option == f"drop {colour} key":
+        return "drop its key"
+    return option.split()[0] if option.split()[0] in ("explore", "wait") else "other"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="LockedHallway-4Rooms")
+    parser.add_argument("--seed", type=int, default=3000, help="collect seed (fresh situations)")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--situations", type=int, default=60, help="key-holder agent texts to label")
+    parser.add_argument("--prompts", nargs="*", default=list(DEFAULT_PROMPTS), help="templates (names or files)")
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
+    args = parser.parse_args()
+
+    out = Path(tempfile.mkdtemp()) / args.env
+    collect(CollectConfig(env=args.env, out=out, episodes=args.episodes, policy="skills", seed=args.seed))
+    dataset = Dataset.open(out)
+    targets = oracle_targets(dataset)
+    pairs, seen = [], set()  # (cid, agent, text, options, colour), one per distinct agent text
+    for cid, (texts, options) in distinct_contexts(dataset).items():
+        for agent, text in enumerate(texts):
+            colour = key_holder(text)
+            if colour and text not in seen and f"open {colour} door" in options[agent]:
+                seen.add(text)
+                pairs.append((cid, agent, text, options[agent], colour))
+    pairs = pairs[: args.situations]
+    chooser = Counter(kind(targets[(cid, a)].option, colour) for cid, a, _t, _o, colour in pairs)
+    print(f"{args.env}, seed {args.seed}: {len(seen)} key-holder agent texts, {len(pairs)} labelled; "
+          f"the chooser's choice there: {dict(chooser)}")
+
+    backend = LlamaCppBackend(args.model, n_threads=args.threads)
+    task = task_for(resolve(args.env).family, dataset.manifest["env"]["kwargs"])
+    results = {"env": args.env, "seed": args.seed, "pairs": len(pairs), "chooser": dict(chooser),
+               "model": backend.name, "prompts": {}}
+    for name in args.prompts:
+        template = load_template(name)
+        spec = make_spec(LabelConfig(data=out, rounds=1), template, backend.name, backend.sha256)
+        teacher = Teacher(backend, template, spec, task)
+        started = time.perf_counter()
+        kinds: Counter[str] = Counter()
+        p_open = p_drop = agree = 0.0
+        rows = []
+        for cid, agent, text, options, colour in pairs:
+            probs = teacher.answer(Ask(cid, agent, 1, text, tuple(options), "")).probs
+            best = options[max(range(len(options)), key=lambda i: (probs[i], -i))]
+            kinds[kind(best, colour)] += 1
+            p = probs[options.index(f"open {colour} door")]
+            p_open += p
+            drop = f"drop {colour} key"
+            p_drop += probs[options.index(drop)] if drop in options else 0.0
+            agree += best == targets[(cid, agent)].option
+            rows.append({"text": text, "choice": best, "p_open": p, "chooser": targets[(cid, agent)].option})
+        n = max(1, len(pairs))
+        row = {"choices": dict(kinds), "mean_p_open": p_open / n, "mean_p_drop": p_drop / n, "top1": agree / n,
+               "seconds": time.perf_counter() - started, "pairs": rows}
+        results["prompts"][template.name] = row
+        print(f"{template.name:<24} open {kinds['open its door']:>3}  drop {kinds['drop its key']:>3}  "
+              f"explore {kinds['explore']:>3}  other {kinds['other'] + kinds['wait']:>3}   "
+              f"mean P(open) {row['mean_p_open']:.3f}  P(drop) {row['mean_p_drop']:.3f}   "
+              f"top-1 vs chooser {row['top1']:.3f}   "
+              f"({row['seconds']:.0f}s)", flush=True)
+        if args.out:
+            args.out.write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
