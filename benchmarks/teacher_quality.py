@@ -58,6 +58,11 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
      {}),
     ("4-shot, noisy channel (the observation scored after each option)", str(PROMPTS / "kshot-channel.txt"), False,
      1, {}),
+    ("4 hand-written LockedHallway examples (built in), length-normalised", "kshot-lockedhallway", True, 1, {}),
+    ("8 hand-written LockedHallway examples as long as the env's, length-normalised",
+     str(PROMPTS / "kshot-lockedhallway-8.txt"), True, 1, {}),
+    ("the same 8 reordered (opening last) and recoloured (no colour answers twice), length-normalised",
+     str(PROMPTS / "kshot-lockedhallway-8b.txt"), True, 1, {}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,29 @@ def test_builtin_templates_render(name):
         assert text.endswith(template.answer_cue)
     plain = template.render("T", "obs", 0, OPTS)
     assert "\n\n\n" not in plain and "performs" not in plain  # an empty debate leaves no gap
+
+
+PROMPT_FILES = sorted((Path(__file__).parents[1] / "benchmarks" / "prompts").glob("*.txt"))
+
+
+@pytest.mark.parametrize("source", [*BUILTIN, *FAMILY_TEMPLATES, *PROMPT_FILES],
+                         ids=lambda s: Path(s).name)
+def test_worked_examples_answer_with_what_the_agent_sees_or_holds(source):
+    """In every worked example (a paragraph with an observation and an answer in braces) the answer
+    names an object the observation mentions -- a hand-written example that picks up a key nobody
+    sees teaches the model nothing -- and every template renders."""
+    template = load_template(source)
+    assert "$" not in template.render("T", "obs", 0, OPTS)
+    answers = 0
+    for block in template.body.split("\n\n"):
+        observation = next((line for line in block.splitlines() if "You are agent" in line), None)
+        for option in re.findall(r"\{([a-z ]+)\}", block):
+            assert observation is not None, block
+            words = option.split()
+            if words[0] not in ("explore", "wait"):
+                assert " ".join(words[-2:]) in observation, (option, observation)
+            answers += 1
+    assert answers >= 1 or "You are agent" not in template.body  # a zero-shot template has none
 
 
 def test_template_files_are_checked(tmp_path):
