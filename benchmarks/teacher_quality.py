@@ -26,7 +26,7 @@ from llm4marl.envs import resolve
 from llm4marl.pipeline.backends import LlamaCppBackend
 from llm4marl.pipeline.collect import CollectConfig, collect
 from llm4marl.pipeline.label import LabelConfig, distinct_contexts, make_spec
-from llm4marl.pipeline.prompt import BUILTIN, load_template, task_for
+from llm4marl.pipeline.prompt import AUTO, BUILTIN, load_template, task_for, template_for
 from llm4marl.pipeline.quality import agreement, baselines, oracle_targets
 from llm4marl.pipeline.teacher import Teacher, aggregate
 
@@ -39,6 +39,7 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("paper's CoT (Fig. 2)", "cot", False, 1, {}),
     ("4-shot examples", "kshot", False, 1, {}),
     ("4-shot examples, length-normalised", "kshot", True, 1, {}),
+    ("the default: --prompt auto (the template measured best per env), length-normalised", "auto", True, 1, {}),
     ("4-shot, length-normalised, calibrated on N/A", "kshot", True, 1, {"calibrate": "na"}),
     ("4-shot, length-normalised, calibrated on the premise", "kshot", True, 1, {"calibrate": "premise"}),
     ("4-shot, length-normalised, options side by side", "kshot", True, 1, {"batch_options": True}),
@@ -62,7 +63,11 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
     ("8 hand-written LockedHallway examples as long as the env's, length-normalised",
      str(PROMPTS / "kshot-lockedhallway-8.txt"), True, 1, {}),
     ("the same 8 reordered (opening last) and recoloured (no colour answers twice), length-normalised",
-     str(PROMPTS / "kshot-lockedhallway-8b.txt"), True, 1, {}),
+     "kshot-lockedhallway-8b", True, 1, {}),
+    ("12 LockedHallway examples: the built-in four, then the 8 reordered, length-normalised",
+     str(PROMPTS / "kshot-lockedhallway-12.txt"), True, 1, {}),
+    ("12 LockedHallway examples: the 8 reordered, then the built-in four, length-normalised",
+     str(PROMPTS / "kshot-lockedhallway-12r.txt"), True, 1, {}),
     ("options listed", "options", False, 1, {}),
     ("options listed, averaged over 3 orders", "options", False, 3, {}),
 )
@@ -98,7 +103,7 @@ def main() -> None:
     run = [style for style in STYLES if not args.styles or style[0] in args.styles]
     # every measured template's examples, not only those run: which situations are measured must not
     # depend on --styles, so runs of different styles compare on the same pairs
-    examples = example_texts([template for _, template, *_ in STYLES if template not in BUILTIN])
+    examples = example_texts([template for _, template, *_ in STYLES if template not in (*BUILTIN, AUTO)])
     work = []  # (env, dataset, task, [(cid, texts, options)])
     tmp = Path(tempfile.mkdtemp())
     for env in args.envs:
@@ -127,11 +132,13 @@ def main() -> None:
     for name, v in results["baselines"].items():
         print(f"{name:<44} top-1 {v['top1']:.3f}   mean P(oracle) {v['mean_p']:.3f}")
     for label, template_name, length_norm, order_average, other in run:
-        template = load_template(template_name)
         started = time.perf_counter()
         per_round: dict[int, dict] = {1: {}, 2: {}}
         per_env: dict[int, dict[str, dict]] = {1: {}, 2: {}}
-        for env, _dataset, task, items in work:
+        for env, dataset, task, items in work:
+            spec_env = resolve(env)
+            template = load_template(template_for(template_name, spec_env.id, dataset.manifest["env"]["kwargs"],
+                                                  spec_env.defaults))
             config = LabelConfig(data=tmp, rounds=2, length_norm=length_norm, order_average=order_average, **other)
             spec = make_spec(config, template, backend.name, backend.sha256)
             teacher = Teacher(backend, template, spec, task)

@@ -176,7 +176,9 @@ def collect(
 
   llm4marl label data/rbd                                  (embedded Gemma 3 270M, score mode, 2 debate rounds)
 
-  llm4marl label data/rbd --model ~/models/qwen2.5-7b-q4_k_m.gguf --rounds 3
+  llm4marl label data/lh4 --rounds 1 --limit 300     (--prompt auto: kshot-lockedhallway-8b on LockedHallway-4Rooms)
+
+  llm4marl label data/rbd --model ~/models/qwen2.5-7b-q4_k_m.gguf --rounds 3 --prompt my-examples.txt
 
   llm4marl label data/rbd --backend openai --base-url http://127.0.0.1:8000 --concurrency 8
                                         (a served model: `llm4marl serve`, vLLM, python -m llama_cpp.server)
@@ -196,8 +198,11 @@ def label(
     backend: Annotated[str, typer.Option(help="llama (in-process) | openai (an OpenAI-compatible server).")] = "llama",
     base_url: Annotated[str | None, typer.Option(help="openai: the server, e.g. http://127.0.0.1:8000")] = None,
     model_name: Annotated[str | None, typer.Option(help="openai: the served model id.")] = None,
-    prompt: Annotated[str, typer.Option(help="Template: kshot | zeroshot | options | cot | kshot-lockedhallway "
-                                        "(hand-written LockedHallway examples), or a file.")] = "kshot",
+    prompt: Annotated[str, typer.Option(help="Template: auto (the one measured best on this env: "
+                                        "kshot-lockedhallway on LockedHallway-2Rooms, kshot-lockedhallway-8b on "
+                                        "-4Rooms, kshot elsewhere) | kshot | zeroshot | options | cot | "
+                                        "kshot-lockedhallway | kshot-lockedhallway-8b (hand-written LockedHallway "
+                                        "examples), or a file.")] = "auto",
     mode: Annotated[str, typer.Option(help="score (exact option likelihoods) | sample (parse N replies).")] = "score",
     rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
     aggregate: Annotated[str, typer.Option(
@@ -262,7 +267,8 @@ def label(
     invalid = f", {result.invalid} with no valid reply (uniform)" if result.invalid else ""
     reused = f" ({result.reused} answers reused from identical prompts)" if result.reused else ""
     console.print(
-        f"[green]teacher {result.teacher_id}[/]: labelled {result.contexts_labelled} contexts with "
+        f"[green]teacher {result.teacher_id}[/] ({result.prompt.removeprefix('builtin:')}): labelled "
+        f"{result.contexts_labelled} contexts with "
         f"{result.llm_calls} LLM calls{reused} in {result.seconds:.1f}s{invalid}; {result.contexts_done_before} were "
         f"already labelled; {result.contexts_total} in this shard.")
     for owner, n in sorted(result.elsewhere.items()):

@@ -474,3 +474,20 @@ def test_label_drift_counts_the_choices_and_probabilities_two_labellings_differ_
     pq.write_table(pa.Table.from_pylist(table, schema=pq.read_schema(part)), part)
     out = bench.drift(ds, Dataset.open(moved), tid)
     assert out["labels"] == rows and 0 < out["choices_differ"] <= len(table) and out["max_abs_dp"] > 0
+
+
+def test_the_default_prompt_is_the_one_measured_best_on_the_env(tmp_path, llm):
+    """--prompt auto labels LockedHallway-4Rooms with its eight hand-written examples (another
+    teacher than kshot's, so both live side by side in one store) and says which template it used."""
+    data = tmp_path / "lh4"
+    collect(CollectConfig(env="LockedHallway-4Rooms", out=data, episodes=1, policy="skills", seed=0))
+    auto = label(LabelConfig(data=data, rounds=1, limit=1), backend=llm)
+    kshot = label(LabelConfig(data=data, rounds=1, limit=1, prompt="kshot"), backend=llm)
+    assert auto.prompt == "builtin:kshot-lockedhallway-8b" and kshot.prompt == "builtin:kshot"
+    assert auto.teacher_id != kshot.teacher_id and auto.contexts_labelled == kshot.contexts_labelled == 1
+    teachers = Dataset.open(data).manifest["teachers"]
+    assert teachers[auto.teacher_id]["prompt"] == "kshot-lockedhallway-8b"
+    example = load_template("kshot-lockedhallway-8b").body.split("\n\n")[1]
+    prompts = duckdb.sql(f"""select prompt from '{data}/transcripts/*.parquet'
+                             where teacher_id = '{auto.teacher_id}'""").fetchall()
+    assert prompts and all(example in p for (p,) in prompts)

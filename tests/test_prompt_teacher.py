@@ -9,15 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from llm4marl.envs import resolve
 from llm4marl.errors import UserError
 from llm4marl.pipeline.prompt import (
     BUILTIN,
     FAMILY_TEMPLATES,
+    MEASURED_BEST,
     debate_lines,
     load_template,
     parse_reply,
     parse_template,
     task_for,
+    template_for,
 )
 from llm4marl.pipeline.teacher import TeacherSpec, aggregate, call_seed, softmax
 
@@ -36,6 +39,23 @@ def test_builtin_templates_render(name):
         assert text.endswith(template.answer_cue)
     plain = template.render("T", "obs", 0, OPTS)
     assert "\n\n\n" not in plain and "performs" not in plain  # an empty debate leaves no gap
+
+
+def test_auto_picks_the_template_measured_best_on_the_env_as_registered():
+    def auto(env: str, **kwargs):
+        spec = resolve(env)
+        return template_for("auto", spec.id, spec.kwargs(**kwargs), spec.defaults)
+
+    assert auto("LockedHallway-4Rooms") == "kshot-lockedhallway-8b"
+    assert auto("LockedHallway-2Rooms") == "kshot-lockedhallway"
+    assert auto("RedBlueDoors-6x6") == auto("SimpleDoorKey") == auto("LockedHallway-6Rooms") == "kshot"
+    # another config of the same world was not measured: the generic examples
+    assert auto("LockedHallway-4Rooms", agents=3) == auto("LockedHallway-4Rooms", room_size=7) == "kshot"
+    spec = resolve("LockedHallway-4Rooms")
+    assert template_for("zeroshot", spec.id, spec.defaults, spec.defaults) == "zeroshot"  # a name is itself
+    for env, name in MEASURED_BEST.items():
+        assert resolve(env).id == env and name in FAMILY_TEMPLATES
+        load_template(name)
 
 
 PROMPT_FILES = sorted((Path(__file__).parents[1] / "benchmarks" / "prompts").glob("*.txt"))

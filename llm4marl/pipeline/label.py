@@ -42,7 +42,7 @@ from llm4marl.pipeline.backends import (
     file_sha256,
     llama_build,
 )
-from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for
+from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for, template_for
 from llm4marl.pipeline.teacher import (
     AGGREGATES,
     AnswerKey,
@@ -67,7 +67,7 @@ class LabelConfig:
     backend: str = "llama"           # llama (in-process) | openai (an OpenAI-compatible server)
     base_url: str | None = None      # openai: the server, e.g. http://127.0.0.1:8000
     model_name: str | None = None    # openai: the served model id (default: the server's first)
-    prompt: str = "kshot"            # a built-in template name or a template file
+    prompt: str = "auto"             # a built-in template name or a template file; auto: the env's measured best
     mode: str = "score"              # score | sample
     rounds: int = 2                  # debate rounds (1: no debate)
     aggregate: str = "last"          # the teacher training reads: last round | mean over rounds
@@ -103,6 +103,7 @@ class LabelResult:
     seconds: float
     manifest: dict[str, Any]
     elsewhere: dict[str, int] = field(default_factory=dict)  # another live writer -> contexts left to it
+    prompt: str = ""         # the template's source ("builtin:kshot" or a path): what --prompt auto chose
 
 
 def _check(config: LabelConfig) -> None:
@@ -251,7 +252,8 @@ def label(
     dataset = Dataset.open(config.data)
     spec_env = resolve(dataset.manifest["env"]["id"])
     task = task_for(spec_env.family, dataset.manifest["env"]["kwargs"])
-    template = load_template(config.prompt)
+    template = load_template(template_for(config.prompt, spec_env.id, dataset.manifest["env"]["kwargs"],
+                                          spec_env.defaults))
     if backend is None and config.backend == "openai":
         backend = OpenAIBackend(config.base_url or "", config.model_name, n_ctx=config.n_ctx,
                                 concurrency=config.concurrency)
@@ -295,7 +297,8 @@ def label(
         calls, reused = sum(len(r.calls) for r in results), sum(r.reused for r in results)
     return LabelResult(tid, len(contexts), len(done), labelled, invalid, calls, reused,
                        time.perf_counter() - started, dataset.manifest,
-                       {owner: sum(o == owner for o in elsewhere.values()) for owner in set(elsewhere.values())})
+                       {owner: sum(o == owner for o in elsewhere.values()) for owner in set(elsewhere.values())},
+                       template.source)
 
 
 def _label_on_ray(config: LabelConfig, dataset: Dataset, spec: TeacherSpec, template: Any, task: str,

@@ -45,7 +45,14 @@ from llm4marl.pipeline.text import object_name
 BUILTIN = ("kshot", "zeroshot", "options", "cot")
 #: Built-in templates whose worked examples are of one env family, written by hand from its task
 #: sentence (prior knowledge, like the task sentence): measured better there only (README, teacher quality).
-FAMILY_TEMPLATES = ("kshot-lockedhallway",)
+FAMILY_TEMPLATES = ("kshot-lockedhallway", "kshot-lockedhallway-8b")
+#: ``--prompt auto`` (the default): the template measured best on an env's fresh situations, as made by
+#: its registered defaults (``benchmarks/teacher_quality.py --contexts 30``, round-1 top-1 against the
+#: chooser on the development collect seed 3000, confirmed on the held-out 4000; docs/results.md, "One
+#: template per env"), ``kshot`` on every other env and config. Measured so far on LockedHallway only.
+AUTO = "auto"
+MEASURED_BEST = {"LockedHallway-2Rooms-v1": "kshot-lockedhallway",    # 0.72 / 0.72 against kshot's 0.55 / 0.58
+                 "LockedHallway-4Rooms-v1": "kshot-lockedhallway-8b"}  # 0.70 / 0.72 against kshot's 0.50 / 0.53
 PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate", "option"})
 DIRECTIONS = ("direct", "channel")
 #: The terminator closing every option: "pick up" cannot take the mass of "pick up red key".
@@ -190,16 +197,28 @@ def parse_template(text: str, source: str) -> Template:
                     direction)
 
 
+def template_for(prompt: str | Path, env_id: str, env_kwargs: dict, env_defaults: dict) -> str | Path:
+    """What ``--prompt`` names on an env: ``auto`` is :data:`MEASURED_BEST`'s template for the env
+    when it is made as registered (``kshot`` otherwise); anything else is itself."""
+    if str(prompt) != AUTO:
+        return prompt
+    as_registered = set(env_kwargs) <= set(env_defaults) and all(env_kwargs.get(k, v) == v
+                                                                 for k, v in env_defaults.items())
+    return MEASURED_BEST.get(env_id, "kshot") if as_registered else "kshot"
+
+
 def load_template(name_or_path: str | Path) -> Template:
-    """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``, ``kshot-lockedhallway``)
-    or a file."""
+    """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``, ``kshot-lockedhallway``,
+    ``kshot-lockedhallway-8b``) or a file (``auto`` is resolved per env first: :func:`template_for`)."""
+    if str(name_or_path) == AUTO:
+        raise ValueError("--prompt auto names a template per env: resolve it with template_for first")
     if str(name_or_path) in BUILTIN + FAMILY_TEMPLATES:
         text = resources.files("llm4marl.pipeline.prompts").joinpath(f"{name_or_path}.txt").read_text()
         return parse_template(text, f"builtin:{name_or_path}")
     path = Path(name_or_path)
     if not path.is_file():
         raise UserError(f"no prompt template {name_or_path!r}: not a built-in "
-                        f"({', '.join(BUILTIN + FAMILY_TEMPLATES)}) nor a file.")
+                        f"({', '.join((AUTO, *BUILTIN, *FAMILY_TEMPLATES))}) nor a file.")
     return parse_template(path.read_text(), str(path))
 
 
