@@ -1,4 +1,5 @@
-"""Benchmark: what does a template tell an agent that holds a key and knows that key's door is locked?
+"""Benchmark: what does a template tell an agent that holds a key and knows that key's door is locked
+(``--case locked``, the default) -- or knows that door open already (``--case open``)?
 
 The LLM's failure on LockedHallway-4Rooms (docs/results.md, "the LLM with a refresh's reach"): where the
 agent holds a key and its text names that key's door locked, the chooser opens the door; the default
@@ -6,9 +7,13 @@ kshot template says "drop the key" in most such labels. This labels those agent 
 with each template (round 1, no debate) and reports, per template, the share whose top option opens
 the agent's door / drops its key / explores / is something else, the mean probability of opening the
 door and of dropping the key, and the top-1 agreement with the scripted chooser on the same pairs.
+With ``--case open`` the key has done its work: the chooser drops it (to free the hands for the next
+key), and a greedy student that does not is what fails LockedHallway-4Rooms' greedy eval (docs/results.md,
+2026-12-25).
 
     python benchmarks/keyholders.py [--env LockedHallway-4Rooms] [--seed 3000] [--episodes 100]
-        [--situations 60] [--prompts kshot benchmarks/prompts/kshot-open-last.txt ...] [--out keyholders.json]
+        [--situations 60] [--prompts kshot benchmarks/prompts/kshot-open-last.txt ...] [--case locked|open]
+        [--out keyholders.json]
 
 The situations come from a fresh exploratory dataset (skills policy, ``--seed``), the most visited first,
 an agent text kept once (the same text is the same prompt). Each pair is scored with its own agent's
@@ -40,10 +45,11 @@ DEFAULT_PROMPTS = ("kshot", str(PROMPTS / "kshot-open-last.txt"), str(PROMPTS / 
 HOLDS = re.compile(r"holds an? (\w+) key")
 
 
-def key_holder(text: str) -> str | None:
-    """The colour of the key the agent holds when its text also names that colour's door locked."""
+def key_holder(text: str, door: str = "locked") -> str | None:
+    """The colour of the key the agent holds when its text also names that colour's door ``door``
+    (locked, or open)."""
     held = HOLDS.search(text)
-    if held and re.search(rf"\blocked {held.group(1)} door", text):
+    if held and re.search(rf"\b{door} {held.group(1)} door", text):
         return held.group(1)
     return None
 
@@ -65,6 +71,8 @@ def main() -> None:
     parser.add_argument("--prompts", nargs="*", default=list(DEFAULT_PROMPTS), help="templates (names or files)")
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--case", choices=("locked", "open"), default="locked",
+                        help="the held key's door as the agent's text names it")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     args = parser.parse_args()
 
@@ -75,18 +83,20 @@ def main() -> None:
     pairs, seen = [], set()  # (cid, agent, text, options, colour), one per distinct agent text
     for cid, (texts, options) in distinct_contexts(dataset).items():
         for agent, text in enumerate(texts):
-            colour = key_holder(text)
-            if colour and text not in seen and f"open {colour} door" in options[agent]:
+            colour = key_holder(text, args.case)
+            its_option = f"open {colour} door" if args.case == "locked" else f"drop {colour} key"
+            if colour and text not in seen and its_option in options[agent]:
                 seen.add(text)
                 pairs.append((cid, agent, text, options[agent], colour))
     pairs = pairs[: args.situations]
     chooser = Counter(kind(targets[(cid, a)].option, colour) for cid, a, _t, _o, colour in pairs)
-    print(f"{args.env}, seed {args.seed}: {len(seen)} key-holder agent texts, {len(pairs)} labelled; "
+    print(f"{args.env}, seed {args.seed}: {len(seen)} key-holder agent texts (its door {args.case}), "
+          f"{len(pairs)} labelled; "
           f"the chooser's choice there: {dict(chooser)}")
 
     backend = LlamaCppBackend(args.model, n_threads=args.threads)
     task = task_for(resolve(args.env).family, dataset.manifest["env"]["kwargs"])
-    results = {"env": args.env, "seed": args.seed, "pairs": len(pairs), "chooser": dict(chooser),
+    results = {"env": args.env, "seed": args.seed, "case": args.case, "pairs": len(pairs), "chooser": dict(chooser),
                "model": backend.name, "prompts": {}}
     for name in args.prompts:
         template = load_template(name)
@@ -100,7 +110,8 @@ def main() -> None:
             probs = teacher.answer(Ask(cid, agent, 1, text, tuple(options), "")).probs
             best = options[max(range(len(options)), key=lambda i: (probs[i], -i))]
             kinds[kind(best, colour)] += 1
-            p = probs[options.index(f"open {colour} door")]
+            opens = f"open {colour} door"
+            p = probs[options.index(opens)] if opens in options else 0.0
             p_open += p
             drop = f"drop {colour} key"
             p_drop += probs[options.index(drop)] if drop in options else 0.0

@@ -10,7 +10,9 @@ seed). Nothing is trained; a table not run yet is left out with a line saying so
 "at its best" is whichever of its settings reaches 90 % on more seeds, then sooner (MAPPO: its
 defaults, 5 x 1, and 15 x 4 epochs x minibatches; PPO: 5 x 4 on today's defaults and 5 x 4 with the
 `gru` actor and MAPPO's critic, table1-student-5x4's, the same datasets, seeds and budget): each
-baseline with its own best settings.
+baseline with its own best settings. Where a table's row was run on a setting the defaults have since
+left, the row of the table run on the new default stands in for it (``SUPERSEDED``; the sources line
+names it).
 """
 
 from __future__ import annotations
@@ -40,6 +42,13 @@ TAUGHT = {
 #: baseline's own settings too: PPO with the gru actor and MAPPO's critic at 5 x 4 learnt SimpleDoorKey
 #: sooner than PPO does on today's defaults
 EARLIER_PLAIN = {"table1-defaults": (("table1-student-5x4", "PPO"),)}
+#: rows of another table that stand in for a column of one env, where the table's own row was run on a
+#: setting the defaults have since left (same dataset, seeds, budget and student): its LockedHallway-2Rooms
+#: LLM rows were labelled with kshot, and since 2026-12-24 ``label --prompt auto``, the default, picks the
+#: built-in LockedHallway examples there (experiments/marl-defaults-lh2-lh-examples.toml)
+SUPERSEDED = {("marl-defaults", "LockedHallway-2Rooms-v1"): {
+    "LLM, round 1": ("marl-defaults-lh2-lh-examples", "MAPPO+LLM (1 round, LockedHallway examples)"),
+    "LLM + debate": ("marl-defaults-lh2-lh-examples", "MAPPO+LLM+MAD (2 rounds, LockedHallway examples)")}}
 #: why a cell is empty
 EMPTY = {("table1-defaults", "local chooser"): "= chooser", ("table1-defaults", "LLM + debate"): "one agent"}
 
@@ -87,6 +96,7 @@ def _budget(steps: float) -> str:
 
 def summarise(results: Path) -> tuple[str, list[tuple[str, dict[str, dict[str, Any]]]]]:
     missing, per_env = [], []
+    stand_ins: dict[str, dict[str, list[str]]] = {}  # table -> env -> the columns it stands in for
     for table in PLAIN:
         path = results / table / "report.json"
         if not path.is_file():
@@ -109,6 +119,16 @@ def summarise(results: Path) -> tuple[str, list[tuple[str, dict[str, dict[str, A
             for column in COLUMNS[1:]:
                 if TAUGHT[table].get(column) in rows:
                     shown[column] = rows[TAUGHT[table][column]]
+            for column, (other, label) in SUPERSEDED.get((table, env), {}).items():
+                path = results / other / "report.json"
+                found = [g for g in json.loads(path.read_text()) if g["env"] == env and g["label"] == label] \
+                    if path.is_file() else []
+                if found:
+                    shown[column] = found[0]
+                    stand_ins.setdefault(other, {}).setdefault(env, []).append(column)
+                else:
+                    missing.append(f"{other}: no {label!r} row on {env} yet, so {table}'s own row stands "
+                                   f"(python experiments/run.py experiments/{other}.toml)")
             per_env.append((env, shown, table))
     out = []
     for title, show in TABLES:
@@ -122,6 +142,8 @@ def summarise(results: Path) -> tuple[str, list[tuple[str, dict[str, dict[str, A
                        + " | ".join(cells) + " |")
         out.append("")
     sources = [f"[{t}](../{t}/report.md)" for t in PLAIN if (results / t / "report.json").is_file()]
+    sources += [f"[{t}](../{t}/report.md) (" + "; ".join(f"{env}: {' and '.join(c)}" for env, c in where.items()) + ")"
+                for t, where in stand_ins.items()]
     out.append("Sources: " + ", ".join(sources) + " (`python experiments/summary.py`).")
     out += [f"- {m}" for m in missing]
     return "\n".join(out) + "\n", [(env, shown) for env, shown, _ in per_env]

@@ -199,3 +199,30 @@ def test_the_summary_takes_plain_at_its_best_and_says_what_is_missing(tmp_path: 
     # more seeds to 90 % beats sooner on fewer seeds
     assert summary.best_plain({g["label"]: g for g in groups[:2]}, ("MAPPO", "MAPPO (15x4 epochs)"))["label"] == (
         "MAPPO (15x4 epochs)")
+
+
+def test_the_summary_takes_a_row_run_on_the_new_default_where_the_table_was_run_on_an_old_one(tmp_path: Path):
+    env = "LockedHallway-2Rooms-v1"
+
+    def group(label: str, steps: float, aulc: float) -> dict:
+        return {"env": env, "label": label, "steps_to_90_per_seed": [steps] * 3, "steps_to_90": steps,
+                "normalised_aulc": aulc, "env_steps": 301056.0, "eval_success_greedy": 1.0,
+                "eval_success_sampled": 1.0}
+
+    (tmp_path / "marl-defaults").mkdir()
+    (tmp_path / "marl-defaults" / "report.json").write_text(json.dumps(
+        [group("MAPPO (15x4 epochs)", 90e3, 0.7), group("MAPPO+LLM (1 round)", 60e3, 0.81),
+         group("MAPPO+LLM+MAD (2 rounds)", 50e3, 0.82)]))
+    cmd = [sys.executable, str(ROOT / "experiments" / "summary.py"), "--results", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    assert "60.0k = **0.67**" in out and "no 'MAPPO+LLM (1 round, LockedHallway examples)' row" in out
+
+    (tmp_path / "marl-defaults-lh2-lh-examples").mkdir()
+    (tmp_path / "marl-defaults-lh2-lh-examples" / "report.json").write_text(json.dumps(
+        [group("MAPPO+LLM (1 round, LockedHallway examples)", 45e3, 0.87)]))
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    row = next(line for line in out.splitlines() if line.startswith(f"| {env} (300k, 3)"))
+    assert "45.0k = **0.50**" in row and "60.0k" not in row  # round 1 from the table run on the new default
+    assert "50.0k = **0.56**" in row  # debate not rerun there yet: the table's own row stands, and says so
+    assert f"marl-defaults-lh2-lh-examples/report.md) ({env}: LLM, round 1)" in out
+    assert "no 'MAPPO+LLM+MAD (2 rounds, LockedHallway examples)' row" in out
