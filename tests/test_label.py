@@ -491,3 +491,28 @@ def test_the_default_prompt_is_the_one_measured_best_on_the_env(tmp_path, llm):
     prompts = duckdb.sql(f"""select prompt from '{data}/transcripts/*.parquet'
                              where teacher_id = '{auto.teacher_id}'""").fetchall()
     assert prompts and all(example in p for (p,) in prompts)
+
+
+def test_a_refresh_finds_a_template_that_moved_by_its_bytes(tiny, llm, tmp_path):
+    """Labels made with a template file that has since gone (made built in, as kshot-lockedhallway-8b was,
+    or a copy of a built-in) still rebuild their teacher for a refresh: the built-in with the same sha256.
+    A file that is gone and is no built-in is a clear error that says what to do."""
+    from importlib import resources
+
+    from llm4marl.pipeline.label import teacher_from_manifest
+
+    builtin = resources.files("llm4marl.pipeline.prompts").joinpath("kshot.txt").read_text()
+    for name, text in (("copy", builtin), ("mine", builtin.replace("Action:", "Answer:"))):
+        data = tmp_path / name / "rbd"
+        shutil.copytree(tiny, data)
+        template = tmp_path / f"{name}.txt"
+        template.write_text(text)
+        teacher_id = label(LabelConfig(data=data, prompt=str(template), rounds=1, limit=2), backend=llm).teacher_id
+        assert teacher_from_manifest(Dataset.open(data), teacher_id).template.source == str(template)
+        template.unlink()
+        if name == "copy":
+            found = teacher_from_manifest(Dataset.open(data), teacher_id).template
+            assert found.source == "builtin:kshot" and found.sha256 == load_template("kshot").sha256
+        else:
+            with pytest.raises(UserError, match=r"is not there any more and is no built-in.*--no-refresh"):
+                teacher_from_manifest(Dataset.open(data), teacher_id)

@@ -42,7 +42,7 @@ from llm4marl.pipeline.backends import (
     file_sha256,
     llama_build,
 )
-from llm4marl.pipeline.prompt import Template, debate_lines, load_template, task_for, template_for
+from llm4marl.pipeline.prompt import Template, builtin_with_sha256, debate_lines, load_template, task_for, template_for
 from llm4marl.pipeline.teacher import (
     AGGREGATES,
     AnswerKey,
@@ -462,7 +462,16 @@ def teacher_from_manifest(dataset: Dataset, teacher_id: str) -> Teacher:
     entry = dataset.manifest.get("teachers", {}).get(teacher_id)
     if entry is None:
         raise UserError(f"{dataset.root} has no teacher {teacher_id}.")
-    template = load_template(entry["prompt_source"].removeprefix("builtin:"))
+    source = entry["prompt_source"].removeprefix("builtin:")
+    if entry["prompt_source"].startswith("builtin:") or Path(source).is_file():
+        template = load_template(source)
+    else:  # a file no longer there: the same bytes as a built-in do (a template made built in, a copy)
+        found = builtin_with_sha256(entry["prompt_sha256"])
+        if found is None:
+            raise UserError(f"the template {source} that labelled {dataset.root} is not there any more and is no "
+                            "built-in: put the file back to label new situations the same way, or train with "
+                            "--no-refresh.")
+        template = found
     if template.sha256 != entry["prompt_sha256"]:
         raise UserError(f"the template {entry['prompt_source']} changed since {dataset.root} was labelled; "
                         "new labels would not match the old ones (use --no-refresh).")

@@ -222,6 +222,16 @@ def load_template(name_or_path: str | Path) -> Template:
     return parse_template(path.read_text(), str(path))
 
 
+def builtin_with_sha256(sha256: str) -> Template | None:
+    """The built-in template whose bytes hash to ``sha256``, if one does: a dataset labelled with a
+    template file that has since become a built-in (or with a copy of one) still names its teacher."""
+    for name in BUILTIN + FAMILY_TEMPLATES:
+        template = load_template(name)
+        if template.sha256 == sha256:
+            return template
+    return None
+
+
 def task_for(family: str, env_kwargs: dict) -> str:
     task = TASKS.get(family, "The agents must complete the task.")
     return task + (LAVA_NOTE if env_kwargs.get("lava") else "")
