@@ -445,7 +445,9 @@ def train(
     target_kl: Annotated[float | None, typer.Option(
         help="Stop a batch's PPO epochs before a gradient step whose minibatch has drifted more than this "
              "(approximate KL) from the rollout policy (default 0: off; e.g. 0.02).")] = None,
-    schedule: Annotated[str | None, typer.Option(help="lambda_t: linear | llm4teach | adaptive | plateau.")] = None,
+    schedule: Annotated[str | None, typer.Option(
+        help="lambda_t: linear | llm4teach | adaptive | plateau | situation (a linear anneal per situation, "
+             "from when the student first meets it).")] = None,
     distill_epochs: Annotated[int | None, typer.Option(
         help="Extra actor-only passes of the KL term over each batch's labelled steps (default 10).")] = None,
     advisor: Annotated[float | None, typer.Option(

@@ -445,3 +445,37 @@ def test_jump_start_shrinks_to_zero_at_the_anneal_and_resumes_exactly(tmp_path: 
         Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", jump_start=5))
     with pytest.raises(UserError, match="--jump-start"):
         Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "bad", teacher="oracle", jump_start=-1))
+
+
+def test_situation_schedule_anneals_each_situation_from_when_the_student_first_meets_it(tmp_path: Path):
+    assert schedules.situation(100, 100, 2.0, 50) == 2.0             # met just now: full weight
+    assert schedules.situation(125, 100, 2.0, 50) == pytest.approx(1.0)
+    assert schedules.situation(150, 100, 2.0, 50) == 0.0 and schedules.situation(900, 100, 2.0, 50) == 0.0
+    kw = {**TINY, "teacher": "oracle", "schedule": "situation", "anneal_steps": 10**6}
+    trainer = Trainer(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "t", total_steps=10 * 256,
+                                  **{**kw, "num_envs": 8}))
+    first = trainer.iteration()
+    assert trainer.first_met and set(trainer.first_met.values()) <= set(range(0, 256, 8))  # met in the first batch
+    assert first["teacher_coef"] > 0.99 and first["kl_to_teacher"] > 0
+    for key in trainer.first_met:  # every situation met so far was met long ago: only new ones are taught
+        trainer.first_met[key] = -10**7
+    known = set(trainer.first_met)
+    second = trainer.iteration()
+    new = set(trainer.first_met) - known
+    assert all(trainer.first_met[k] in range(256, 512, 8) for k in new)
+    assert 0.0 <= second["teacher_coef"] < 0.9  # the steps of situations met before weigh nothing
+    assert new and second["kl_to_teacher"] > 0  # (the KL over the steps still taught)
+    # the distillation step follows the batch's mean weight: a few new situations do not get lambda_0's
+    assert trainer.distill_optim.param_groups[0]["lr"] < 0.5 * trainer.config.lr
+    # resumed, the first meetings are kept, so the run goes on as if never stopped
+    full = train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "full", **{**kw, "anneal_steps": 3 * 64},
+                             total_steps=6 * 64))
+    train(TrainConfig(env="RedBlueDoors-6x6", out=tmp_path / "cut", **{**kw, "anneal_steps": 3 * 64},
+                      total_steps=3 * 64))
+    resumed = train(TrainConfig(env="-", out=tmp_path / "cut", total_steps=6 * 64), resume=True)
+    drop = ("sps", "seconds")
+    assert _nan_equal([{k: v for k, v in r.items() if k not in drop} for r in full.metrics],
+                      [{k: v for k, v in r.items() if k not in drop} for r in resumed.metrics])
+    coefs = [r["teacher_coef"] for r in full.metrics]
+    assert coefs[0] > 0.85 and coefs == sorted(coefs, reverse=True)
+    assert coefs[3] > 0.0  # at the anneal's end (linear's lambda 0) the situations met later are still taught

@@ -74,7 +74,7 @@ class TrainConfig:
     #                                   pi_aux)), its RL loss by 1 - w (pi_aux: an imitation-only head); 0: off [O]
     jump_start: int = 0               # Jump-Start RL: the teacher acts for the first H steps of every episode, H
     #                                   shrinking linearly to 0 at anneal_steps; its steps train the KL term only [O]
-    schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau (distill/schedules.py) [O]
+    schedule: str = "linear"          # lambda_t: linear | llm4teach | adaptive | plateau | situation (schedules.py) [O]
     seed: int = 0
     threads: int | None = None        # torch threads; None: torch's default (the cores). Float sums, so every
     #                                   figure, depend on it: recorded resolved, a resumed run keeps it [O]

@@ -13,13 +13,24 @@
 - ``plateau`` (ours): lambda halves whenever the KL to the teacher has not fallen by 1 % in 5
   iterations -- the student has taken in what it can -- and is 0 below 1 % of ``teacher_coef``:
   imitation first, then RL alone, at a pace each env sets by itself. Past ``anneal_steps``, 0.
+- ``situation`` (ours): the linear anneal, one per situation, started when the student first meets
+  it: a labelled step of situation s at env step t weighs ``teacher_coef * linear(t - t_s)``, t_s the
+  env step the student first met s (its context and agent) in training. The situations of the start
+  are let go as with ``linear``; one that only a better student reaches (an agent holding the key of a
+  door already open, late on LockedHallway-4Rooms) gets the teacher's full weight when it first comes.
+  The refresh labels new situations while t < ``anneal_steps``, as with ``linear`` (as many labels).
+  The KL term is the sum of w KL over every labelled step of the batch divided by their number, and
+  the distillation pass's step follows the batch's mean w: equal weights give ``linear``. (Averaged
+  over the steps still taught instead, a batch with a few new situations got lambda_0's full pull on
+  them, and LockedHallway-4Rooms' students collapsed to a deterministic policy that never succeeds.)
+  Measured: worse than both linear anneals there (1 success in 500k on two seeds; the default 85-327).
 """
 
 from __future__ import annotations
 
 import math
 
-SCHEDULES = ("linear", "llm4teach", "adaptive", "plateau")
+SCHEDULES = ("linear", "llm4teach", "adaptive", "plateau", "situation")
 LLM4TEACH_STEP, LLM4TEACH_FLOOR, LLM4TEACH_OFF = 0.005, 0.1, 3000
 
 
@@ -28,6 +39,11 @@ def linear(env_steps: int, coef0: float, anneal_steps: int) -> float:
     if anneal_steps <= 0:
         return 0.0
     return coef0 * max(0.0, 1.0 - env_steps / anneal_steps)
+
+
+def situation(env_steps: int, first_met: int, coef0: float, anneal_steps: int) -> float:
+    """The ``situation`` schedule's weight of a situation first met at env step ``first_met``."""
+    return linear(env_steps - first_met, coef0, anneal_steps)
 
 
 def llm4teach(iteration: int, coef0: float) -> float:

@@ -146,6 +146,10 @@ class TeacherPolicy:
             return None
         return tracker.skill_mixture(a, *coded)
 
+    def has_label(self, tracker: SituationTracker, a: int) -> bool:
+        """Whether there is a teacher for agent ``a`` here (cheap: the answer is kept per situation)."""
+        return self._coded_probs(tracker, a) is not None
+
     def _coded_probs(self, tracker: SituationTracker, a: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The options with p > 0 as skill codes, and their p: computed once per distinct entry."""
         if self.where is not None and (tracker.context_id, a) not in self.where:

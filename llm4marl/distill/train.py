@@ -148,6 +148,8 @@ class Trainer:
         self.student_return = schedules.RunningReturn()
         self.plateau = schedules.Plateau(config.teacher_coef)
         self.teacher_return = math.nan  # the teacher acting alone (adaptive schedule), measured at the start
+        #: the env step at which the student first met each situation, (context id, agent) (situation schedule)
+        self.first_met: dict[tuple[str, int], int] = {}
         chooser = None if self.teacher is None else self.teacher.chooser
         self.trackers = [SituationTracker(env, oracle=chooser, text_version=text_version) for env in self.envs]
         self.episodes_started = 0
@@ -216,6 +218,8 @@ class Trainer:
             return schedules.adaptive(self.student_return.value, self.teacher_return, cfg.teacher_coef)
         if cfg.schedule == "plateau":
             return self.plateau.coef
+        if cfg.schedule == "situation":  # lambda_0, each labelled step weighed by its situation's anneal
+            return cfg.teacher_coef
         return schedules.linear(self.env_steps, cfg.teacher_coef, cfg.anneal_steps)
 
     def _jump_horizon(self) -> int:
@@ -248,6 +252,9 @@ class Trainer:
         buf_actor = np.zeros((T, B, self.actor_input.dim), np.float32)
         buf_critic = np.zeros((T, B, self.critic_input.dim), np.float32)
         buf = {k: np.zeros((T, B), np.float32) for k in ("act", "logp", "val", "rew", "done", "alive", "has_t")}
+        buf["w_t"] = np.ones((T, B), np.float32)  # each labelled step's weight (situation schedule; else 1)
+        by_situation = cfg.schedule == "situation"
+        weight_sum, weighed = 0.0, 0
         buf["own"] = np.ones((T, B), np.float32)  # 0 where the teacher acted (jump start)
         buf_teacher = np.zeros((T, B, N_ACTIONS), np.float32)
         buf_hidden = torch.zeros(T, B, self.hidden.shape[1]) if self.hidden is not None else None
@@ -275,6 +282,15 @@ class Trainer:
                     tracker = self.trackers[e]
                     for name in live:
                         i = e * self.n_agents + env.agent_index[name]
+                        if by_situation:  # only a situation still taught is asked (and counts in the hit rate)
+                            met = self.first_met.setdefault((tracker.context_id, env.agent_index[name]),
+                                                            self.env_steps)
+                            w = schedules.situation(self.env_steps, met, 1.0, cfg.anneal_steps)
+                            weight_sum, weighed = weight_sum + w, weighed + 1
+                            buf["w_t"][t, i] = w
+                            if w <= 0 and not lead:  # let go: a label counts (weight 0) in the KL's mean
+                                buf["has_t"][t, i] = float(self.teacher.has_label(tracker, env.agent_index[name]))
+                                continue
                         asked += 1
                         probs = self.teacher.distribution(tracker, env.agent_index[name])
                         if probs is not None:
@@ -313,7 +329,8 @@ class Trainer:
         mine = (tensors["alive"] > 0) & (tensors["own"] > 0)
         self.value_norm.update(returns[mine])
         critic = _critic_fit(tensors["val"][mine], returns[mine])
-        new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and coef > 0 else 0
+        refreshing = coef > 0 and not (by_situation and self.env_steps > cfg.anneal_steps)  # as many as linear
+        new_labels = self._refresher.refresh(self.teacher.table) if self._refresher is not None and refreshing else 0
         stats = self._update(torch.from_numpy(buf_actor), torch.from_numpy(buf_critic), tensors, adv, returns,
                              torch.from_numpy(buf_teacher), coef, buf_hidden)
         self.iteration_done += 1
@@ -330,7 +347,8 @@ class Trainer:
             "success_rate": float(np.mean([s for *_, s in episodes])) if episodes else math.nan,
             "mean_return": mean_return,
             "episode_length": float(np.mean([n for _, n, _ in episodes])) if episodes else math.nan,
-            "teacher_coef": coef, "jump_start": horizon, "teacher_acted": teacher_acted,
+            "teacher_coef": coef * weight_sum / max(weighed, 1) if by_situation else coef,  # situation: the mean
+            "jump_start": horizon, "teacher_acted": teacher_acted,
             "label_hit_rate": hits / asked if asked else math.nan,
             "new_labels": new_labels, "sps": T * cfg.num_envs / seconds, "seconds": seconds,
             "teacher_return": self.teacher_return, **critic, **stats,
@@ -347,8 +365,11 @@ class Trainer:
         critic_in, teacher = flat(critic_in), flat(teacher)
         act, old_logp, old_val = flat(buf["act"]).long(), flat(buf["logp"]), flat(buf["val"])
         has_t, adv, returns, own = flat(buf["has_t"]), flat(adv), flat(returns), flat(buf["own"])
-        critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own = (
-            x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own))
+        w_t = flat(buf["w_t"])
+        critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own, w_t = (
+            x[keep] for x in (critic_in, teacher, act, old_logp, old_val, adv, returns, has_t, own, w_t))
+        # situation schedule: the labelled steps still taught (the others weigh 0 and have no pi_T here)
+        taught = has_t * (w_t > 0) if cfg.schedule == "situation" else has_t
         jumped = bool((own == 0).any())  # the teacher acted some steps: the PPO losses skip them
         mine = adv[own > 0] if jumped else adv
         scales = {"adv_std": float(mine.std()) if len(mine) > 1 else math.nan,  # before any scaling
@@ -363,13 +384,14 @@ class Trainer:
         count, stopped = 0, False
         params = [*self.actor.parameters(), *self.critic.parameters()]
         advisor = cfg.advisor > 0 and coef > 0
+        by_situation = cfg.schedule == "situation"
         for _ in range(cfg.epochs):
             if stopped:
                 break
             for minibatch in batch.minibatches(cfg.minibatches):
                 if advisor:
                     idx, logp_all, aux_logp = batch.log_probs_with_aux(minibatch)
-                    w = advisor_weights(teacher[idx], aux_logp, has_t[idx], cfg.advisor)
+                    w = advisor_weights(teacher[idx], aux_logp, taught[idx], cfg.advisor)
                 else:
                     idx, logp_all = batch.log_probs(minibatch)
                 new_logp = logp_all.gather(1, act[idx, None]).squeeze(1)
@@ -392,12 +414,14 @@ class Trainer:
                 value_clip = cfg.clip if cfg.value_clip else None
                 value_loss = (clipped_value_loss(values, old_val_n[value_idx], returns_n[value_idx], value_clip,
                                                  cfg.huber_delta) if len(value_idx) else values.sum() * 0.0)
-                kl = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
-                imitation = kl
+                kl = kl_to_teacher(teacher[idx], logp_all, taught[idx])
+                # situation: sum of w KL over every labelled step, taught or not (linear's lambda_t mean KL)
+                imitation = kl_to_teacher(teacher[idx], logp_all, has_t[idx], w_t[idx]) if by_situation else kl
                 if advisor:  # the main head imitates where the auxiliary one can; the auxiliary always
-                    imitation = (kl_to_teacher(teacher[idx], logp_all, has_t[idx], w)
-                                 + kl_to_teacher(teacher[idx], aux_logp, has_t[idx]))
-                    sums["advisor_weight"] += float(w.sum() / has_t[idx].sum().clamp_min(1.0))
+                    mine_w = w * w_t[idx] if by_situation else w
+                    imitation = (kl_to_teacher(teacher[idx], logp_all, has_t[idx], mine_w)
+                                 + kl_to_teacher(teacher[idx], aux_logp, taught[idx]))
+                    sums["advisor_weight"] += float(w.sum() / taught[idx].sum().clamp_min(1.0))
                 loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy + coef * imitation
                 self._step(self.optim, loss, params)
                 for k, v in (("policy_loss", policy_loss), ("value_loss", value_loss), ("entropy", entropy),
@@ -407,33 +431,43 @@ class Trainer:
         out = {k: v / count for k, v in sums.items()}
         out["ppo_steps"] = float(count)
         out.update(scales)
-        if not has_t.any():
+        if not taught.any():
             out["kl_to_teacher"] = math.nan
-        if not (advisor and has_t.any()):
+        if not (advisor and taught.any()):
             out["advisor_weight"] = math.nan
         out["kl_after_distill"] = math.nan
-        if cfg.distill_epochs > 0 and coef > 0 and has_t.any():
-            out["kl_after_distill"] = self._distill(batch, teacher, has_t, coef)
+        if cfg.distill_epochs > 0 and coef > 0 and taught.any():
+            weights = w_t * has_t if by_situation else None
+            out["kl_after_distill"] = self._distill(batch, teacher, taught, coef, weights, int(has_t.sum()))
         return out
 
-    def _distill(self, batch: _Rows | _Chunks, teacher: torch.Tensor, has_t: torch.Tensor, coef: float) -> float:
+    def _distill(self, batch: _Rows | _Chunks, teacher: torch.Tensor, has_t: torch.Tensor, coef: float,
+                 weights: torch.Tensor | None = None, labelled_steps: int = 0) -> float:
         """Actor-only passes of KL(pi_T || pi_theta) over the labelled agent-steps; the step size
-        follows lambda_t / lambda_0. Returns the KL over them after the last pass."""
+        follows lambda_t / lambda_0. With ``weights`` (the situation schedule's, 0 on the labelled steps
+        let go: ``has_t`` then marks the others), the step size also follows the weights' mean over
+        every labelled step (``labelled_steps`` of them) and each pass is the weighted mean of the
+        KL -- so equal weights w give linear's lambda_0 w. Returns the (unweighted) KL over
+        ``has_t``'s steps after the last pass."""
         cfg = self.config
+        scale = min(1.0, coef / cfg.teacher_coef)
+        if weights is not None:
+            scale *= float(weights.sum()) / max(labelled_steps, 1)
         for group in self.distill_optim.param_groups:
-            group["lr"] = cfg.lr * min(1.0, coef / cfg.teacher_coef)
+            group["lr"] = cfg.lr * scale
         params = list(self.actor.parameters())
         labelled = torch.nonzero(has_t > 0).squeeze(1)
         for _ in range(cfg.distill_epochs):
             for minibatch in batch.minibatches(cfg.distill_minibatches, labelled):
                 if cfg.advisor > 0:
                     idx, logp_all, aux_logp = batch.log_probs_with_aux(minibatch)
+                    mask = has_t[idx] if weights is None else weights[idx]  # weights: a weighted mean
                     w = advisor_weights(teacher[idx], aux_logp, has_t[idx], cfg.advisor)
-                    loss = (kl_to_teacher(teacher[idx], logp_all, has_t[idx], w)
-                            + kl_to_teacher(teacher[idx], aux_logp, has_t[idx]))
+                    loss = (kl_to_teacher(teacher[idx], logp_all, mask, w)
+                            + kl_to_teacher(teacher[idx], aux_logp, mask))
                 else:
                     idx, logp_all = batch.log_probs(minibatch)
-                    loss = kl_to_teacher(teacher[idx], logp_all, has_t[idx])
+                    loss = kl_to_teacher(teacher[idx], logp_all, has_t[idx] if weights is None else weights[idx])
                 self._step(self.distill_optim, loss, params)
         with torch.no_grad():
             kl, n = 0.0, 0
@@ -468,6 +502,7 @@ class Trainer:
             "distill_optim": self.distill_optim.state_dict(), "value_norm": self.value_norm.state_dict(),
             "student_return": self.student_return.state_dict(), "teacher_return": self.teacher_return,
             "plateau": self.plateau.state_dict(),
+            "first_met": [[c, a, t] for (c, a), t in self.first_met.items()],
             "torch_rng": torch.get_rng_state(), "iteration": self.iteration_done, "env_steps": self.env_steps,
             "actor_hidden": self.hidden,
             "config": self.config.to_json(),
@@ -494,6 +529,7 @@ class Trainer:
             self.student_return.load_state_dict(state["student_return"])
             self.teacher_return = state["teacher_return"]
             self.plateau.load_state_dict(state["plateau"])
+        self.first_met = {(c, int(a)): int(t) for c, a, t in state.get("first_met", [])}
         self.value_norm.load_state_dict(state["value_norm"])
         if self.hidden is not None:
             self.hidden = state["actor_hidden"]
