@@ -23,7 +23,7 @@
   the distillation pass's step follows the batch's mean w: equal weights give ``linear``. (Averaged
   over the steps still taught instead, a batch with a few new situations got lambda_0's full pull on
   them, and LockedHallway-4Rooms' students collapsed to a deterministic policy that never succeeds.)
-  Measured: worse than both linear anneals there (1 success in 500k on two seeds; the default 85-327).
+  Measured: worse than both linear anneals there (1 success in 1M on two seeds; the default 85-327 by 500k).
 """
 
 from __future__ import annotations
