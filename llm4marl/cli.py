@@ -220,7 +220,9 @@ def label(
     debate: Annotated[str, typer.Option(
         help="How a debate round tells an agent the others' last choices: performs (\"Agent 2 performs open red "
              "door.\", the paper's) | plans (\"Agent 2 is going to open the red door.\") | distribution "
-             "(\"Agent 2 is likely to open the red door (60 %) or explore (30 %).\").")] = "performs",
+             "(\"Agent 2 is likely to open the red door (60 %) or explore (30 %).\") | conflicts (only an agent "
+             "that chose the errand a surer agent chose is told that agent's plan and asked again; the others' "
+             "answers stand).")] = "performs",
     samples: Annotated[int, typer.Option(help="sample: replies per agent and round.")] = 10,
     temperature: Annotated[float, typer.Option(help="sample: temperature.")] = 1.0,
     max_retries: Annotated[int, typer.Option(help="sample: extra asks after an invalid reply.")] = 3,

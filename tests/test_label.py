@@ -422,6 +422,38 @@ def test_debate_in_plans_and_distributions_is_stored_and_reused(tiny, tmp_path, 
     assert len(ids) == 2
 
 
+def test_debate_on_conflicts_asks_only_the_less_sure_claimant_and_is_rebuilt_from_the_store(tiny, tmp_path, llm):
+    """--debate conflicts with the real model on RedBlueDoors (both agents mostly want the red door): every
+    round-2 label is its round-1 one, or that of an agent told a surer agent's plan and asked over its
+    other options (the claimed errand at 0); a resume rebuilds every answer without asking again."""
+    from llm4marl.pipeline.label import make_spec, stored_answers
+    from llm4marl.pipeline.teacher import label_in_rounds
+
+    data = _copy(tiny, tmp_path, "conflicts")
+    label(LabelConfig(data=data, rounds=2, debate="conflicts"), backend=llm)
+    rows = {(cid, a, r): (options, probs) for cid, a, r, options, probs, _ in _labels(data)}
+    told = [(cid, a) for (cid, a, r) in rows if r == 2 and rows[(cid, a, 2)][1] != rows[(cid, a, 1)][1]]
+    assert told, "no conflict in RedBlueDoors' situations: the test no longer tests anything"
+    for cid, a in told:
+        options, first = rows[(cid, a, 1)]
+        favourite = options[int(np.argmax(first))]
+        assert rows[(cid, a, 2)][1][list(options).index(favourite)] == 0.0
+    prompts = [p for (p,) in duckdb.sql(f"select prompt from '{data}/transcripts/*.parquet' where round = 2"
+                                        ).fetchall()]
+    assert len(prompts) <= len(told) and all("is going to" in p for p in prompts)
+    spec = make_spec(LabelConfig(data=data, rounds=2, debate="conflicts"), load_template("kshot"), llm.name, llm.sha256)
+    contexts = distinct_contexts(Dataset.open(data))
+    items = [(cid, list(texts), [tuple(o) for o in opts]) for cid, (texts, opts) in contexts.items()]
+
+    def ask_nothing(asks):
+        assert not asks, f"asked the LLM again: {asks[0]}"
+        return []
+
+    again = label_in_rounds(spec, items, ask_nothing, stored_answers(Dataset.open(data), spec))
+    assert sorted((c.context_id, lab.agent, lab.round, list(lab.probs)) for c in again for lab in c.labels) == \
+        sorted((cid, a, r, list(probs)) for (cid, a, r), (_, probs) in rows.items())
+
+
 def test_each_labels_part_names_the_build_that_scored_it_and_another_build_is_said(
         tiny: Path, llm, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture):
     """Scores agree to the bit on one llama.cpp build and CPU only (docs/results.md, "Where labels

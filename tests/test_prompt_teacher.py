@@ -154,8 +154,9 @@ def test_teacher_id_changes_with_every_setting():
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="na").teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, calibrate="premise").teacher_id,
            TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="plans").teacher_id,
-           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="distribution").teacher_id}
-    assert len(ids) == 9 and all(len(i) == 12 for i in ids)
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="distribution").teacher_id,
+           TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="conflicts").teacher_id}
+    assert len(ids) == 10 and all(len(i) == 12 for i in ids)
     assert TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="performs").teacher_id == base.teacher_id
     with pytest.raises(UserError, match="unknown --debate 'argue'"):
         TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="argue").check()
@@ -230,6 +231,46 @@ def test_debate_lines_say_the_others_choices_in_three_styles():
     assert debate_lines(said, 0, "plans") != debate_lines(said, 0)
     with pytest.raises(UserError, match="unknown --debate"):
         debate_lines(said, 0, "argue")
+
+
+def test_conflicts_tell_only_the_less_sure_claimant_of_an_errand():
+    red = (OPTS, [0.1, 0.1, 0.6, 0.1, 0.1])      # favourite: open red door, p 0.6
+    surer = (OPTS, [0.1, 0.0, 0.8, 0.0, 0.1])    # the same errand, p 0.8
+    said = {0: red, 1: surer, 2: (OPTS, [0.0, 0.0, 0.7, 0.3, 0.0])}
+    assert debate_lines(said, 0, "conflicts") == ("Agent 2 is going to open the red door.\n"
+                                                  "Agent 3 is going to open the red door.\n")
+    assert debate_lines(said, 2, "conflicts") == "Agent 2 is going to open the red door.\n"
+    assert debate_lines(said, 1, "conflicts") == ""  # the surest keeps its errand: nothing to tell it
+    assert debate_lines({0: red, 1: red}, 1, "conflicts") == "Agent 1 is going to open the red door.\n"
+    assert debate_lines({0: red, 1: red}, 0, "conflicts") == ""  # a tie: the lower index keeps it
+    explorers = (OPTS, [0.9, 0.0, 0.1, 0.0, 0.0])
+    assert debate_lines({0: explorers, 1: explorers}, 1, "conflicts") == ""  # explore and wait are no errand
+    other = (OPTS, [0.1, 0.0, 0.0, 0.8, 0.1])
+    assert debate_lines({0: red, 1: other}, 0, "conflicts") == ""  # different errands
+
+
+def test_conflicts_ask_again_only_the_agents_told_something():
+    """--debate conflicts: round 2 asks only the less sure claimant of an errand, with the other's plan and
+    over its other options; every other agent's round-1 distribution stands unasked, counted as reused."""
+    from llm4marl.pipeline.teacher import Answer, label_in_rounds
+
+    spec = TeacherSpec("m.gguf", "a" * 64, "kshot", "b" * 64, debate="conflicts")
+    first = {0: [0.1, 0.1, 0.6, 0.1, 0.1], 1: [0.1, 0.0, 0.8, 0.0, 0.1], 2: [0.7, 0.0, 0.1, 0.1, 0.1]}
+    asked = []
+
+    def answer_all(asks):
+        asked.extend(asks)
+        return [Answer(first[a.agent] if a.round == 1 else [0.0, 0.5, 0.0, 0.5], True, []) for a in asks]
+
+    items = [("c", [f"You are agent {i + 1}. Agent {i + 1} sees a closed red door." for i in range(3)], [OPTS] * 3)]
+    out = label_in_rounds(spec, items, answer_all, {})[0]
+    again = [a for a in asked if a.round == 2]
+    assert [(a.agent, a.debate) for a in again] == [(0, "Agent 2 is going to open the red door.\n")]
+    assert again[0].options == ("explore", "go to red door", "pick up blue key", "wait")  # the rest of its options
+    by = {(lab.agent, lab.round): lab.probs for lab in out.labels}
+    assert by[(0, 2)] == [0.0, 0.5, 0.0, 0.0, 0.5]             # told, asked again; the claimed errand 0
+    assert by[(1, 2)] == first[1] and by[(2, 2)] == first[2]   # nothing to tell: as in round 1
+    assert out.reused == 2 and len(out.labels) == 6
 
 
 def test_template_ensembles_average_probabilities_or_log_probabilities() -> None:

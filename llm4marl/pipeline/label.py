@@ -46,12 +46,12 @@ from llm4marl.pipeline.prompt import Template, builtin_with_sha256, debate_lines
 from llm4marl.pipeline.teacher import (
     AGGREGATES,
     AnswerKey,
-    Ask,
     ContextLabel,
     Teacher,
     TeacherSpec,
     aggregate,
     answer_key,
+    debate_ask,
     spec_dict,
 )
 
@@ -356,9 +356,11 @@ def stored_answers(dataset: Dataset, spec: TeacherSpec) -> dict[AnswerKey, list[
         said = {(r["round"], r["agent"]): (tuple(r["options"]), list(r["probs"])) for r in context}
         for r in context:
             previous = {a: c for (round_, a), c in said.items() if round_ == r["round"] - 1}
-            debate = debate_lines(previous, r["agent"], spec.debate) if r["round"] > 1 else ""
-            ask = Ask(cid, r["agent"], r["round"], r["text"], tuple(r["options"]), debate)
-            answers[answer_key(spec, ask)] = list(r["probs"])
+            ask = debate_ask(spec, cid, r["agent"], r["round"], r["text"], tuple(r["options"]), previous)
+            if ask.round > 1 and spec.debate == "conflicts" and not ask.debate:
+                continue  # its round-1 answer, not asked again
+            probs = dict(zip(r["options"], r["probs"], strict=True))
+            answers[answer_key(spec, ask)] = [probs[o] for o in ask.options]
     return answers
 
 
@@ -501,7 +503,8 @@ def _check_prompt_lengths(teacher: Teacher, contexts: dict, todo: list[str], spe
     for j in range(len(texts)):
         top = tuple(sorted(options[j], key=len, reverse=True)[:3])
         said[j] = (top, [0.4, 0.3, 0.3][: len(top)])
-    debate = debate_lines(said, agent, spec.debate)
+    style = "plans" if spec.debate == "conflicts" else spec.debate  # conflicts says a subset of what plans says
+    debate = debate_lines(said, agent, style)
     prompt = teacher.prompt(texts[agent], agent, options[agent], debate if spec.rounds > 1 else "")
     extra = max(len(o) for o in options[agent]) // 2 + 4 + teacher.template.reasoning_tokens + \
         (spec.max_tokens if spec.mode == "sample" else 0)

@@ -114,8 +114,11 @@ class Template:
 #: ``performs`` "Agent 2 performs open red door." (the paper's MAD: its most probable option, as an
 #: act); ``plans`` "Agent 2 is going to open the red door." (the same choice, as a plan, in words);
 #: ``distribution`` "Agent 2 is likely to open the red door (60 %) or explore (30 %)." (its
-#: distribution: the options of at least 10 %, at most three, to the nearest 10 %).
-DEBATES = ("performs", "plans", "distribution")
+#: distribution: the options of at least 10 %, at most three, to the nearest 10 %); ``conflicts`` tells an
+#: agent only of the agents surer of the same errand as its own (an option on an object, the same string:
+#: both "open red door"), as plans, and asks it to choose among its other options (:func:`claimed`); every
+#: other agent's answer of the round before stands, unasked.
+DEBATES = ("performs", "plans", "distribution", "conflicts")
 
 
 def plan_phrase(option: str) -> str:
@@ -127,6 +130,8 @@ def plan_phrase(option: str) -> str:
 def debate_lines(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: int, style: str = "performs") -> str:
     """The debate preface of agent ``me``: one line for every other agent j, from j's (options,
     probabilities) of the round before, in ``style`` (one of :data:`DEBATES`)."""
+    if style == "conflicts":
+        return _conflict_lines(previous, me)
     lines = []
     for j, (options, probs) in sorted(previous.items()):
         if j == me:
@@ -146,6 +151,42 @@ def debate_lines(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: i
         else:
             raise UserError(f"unknown --debate {style!r}; choose {', '.join(DEBATES)}.")
     return "".join(line + "\n" for line in lines)
+
+
+def _favourite(options: tuple[str, ...], probs: list[float]) -> tuple[str, float]:
+    """The most probable option (ties to the first listed) and its probability."""
+    i = int(max(range(len(probs)), key=lambda k: (probs[k], -k)))
+    return options[i], probs[i]
+
+
+def _claimants(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: int) -> list[int]:
+    """The agents j whose favourite is ``me``'s favourite errand and who are surer of it (ties: the lower
+    index keeps it, as the chooser shares errands out); none when ``me``'s favourite is explore or wait."""
+    if me not in previous:
+        return []
+    mine, my_p = _favourite(*previous[me])
+    if parse(mine).target is None:
+        return []
+    out = []
+    for j, (options, probs) in sorted(previous.items()):
+        theirs, their_p = _favourite(options, probs)
+        if j != me and theirs == mine and (their_p > my_p or (their_p == my_p and j < me)):
+            out.append(j)
+    return out
+
+
+def claimed(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: int) -> tuple[str, ...]:
+    """``--debate conflicts``: the errand of ``me``'s that a surer agent has claimed (empty or one option),
+    which ``me`` is asked to leave to it."""
+    return (_favourite(*previous[me])[0],) if _claimants(previous, me) else ()
+
+
+def _conflict_lines(previous: dict[int, tuple[tuple[str, ...], list[float]]], me: int) -> str:
+    """``conflicts``: a plan line for every agent that claims ``me``'s favourite errand (:func:`claimed`)."""
+    lines = []
+    for j in _claimants(previous, me):
+        lines.append(f"Agent {j + 1} is going to {plan_phrase(_favourite(*previous[j])[0])}.\n")
+    return "".join(lines)
 
 
 def parse_template(text: str, source: str) -> Template:

@@ -26,7 +26,10 @@ same either way.
 Debate: in round r > 1 agent i's prompt carries a line for every other agent j saying what j chose in
 round r - 1: "Agent j performs X." (``debate = "performs"``, the paper's MAD: X is j's most probable
 option), "Agent j is going to X." (``plans``: the same choice as a plan) or "Agent j is likely to X
-(60 %) or Y (30 %)." (``distribution``: j's distribution, not only its argmax). Every round is
+(60 %) or Y (30 %)." (``distribution``: j's distribution, not only its argmax); ``conflicts`` asks
+again only the less sure of two agents whose favourite is the same errand, told the other's plan and
+over its other options (the claimed one gets probability 0 in its label); every other agent's answer
+of the round before stands, unasked. Every round is
 kept; ``aggregate`` (last | mean) says which distribution the teacher is (the mean over rounds is
 the voting baseline debate must beat).
 """
@@ -44,7 +47,7 @@ import numpy as np
 
 from llm4marl.errors import UserError
 from llm4marl.pipeline.backends import Backend, Scores
-from llm4marl.pipeline.prompt import CLOSE, DEBATES, Template, debate_lines, parse_reply
+from llm4marl.pipeline.prompt import CLOSE, DEBATES, Template, claimed, debate_lines, parse_reply
 
 MODES = ("score", "sample")
 AGGREGATES = ("last", "mean", "first")  # first: round 1 alone, i.e. the same teacher without debate
@@ -72,7 +75,8 @@ class TeacherSpec:
     seed: int = 0
     batch_options: bool = False  # score: a prompt's options decoded side by side (LlamaCppBackend)
     calibrate: str = "none"      # score: none | na | premise (content-free input; see Teacher._content_free)
-    debate: str = "performs"     # how round r tells an agent the others' round r - 1: performs | plans | distribution
+    debate: str = "performs"     # how round r tells an agent the others' round r - 1: performs | plans |
+    #                              distribution | conflicts
 
     @property
     def teacher_id(self) -> str:
@@ -359,13 +363,14 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
     outs = [ContextLabel(cid) for cid, _, _ in items]
     previous: list[dict[int, tuple[tuple[str, ...], list[float]]]] = [{} for _ in items]  # agent -> round r - 1
     for round_ in range(1, spec.rounds + 1):
-        asks = [[Ask(cid, agent, round_, text, tuple(opts),
-                     debate_lines(previous[i], agent, spec.debate) if round_ > 1 else "")
+        asks = [[debate_ask(spec, cid, agent, round_, text, tuple(opts), previous[i])
                  for agent, (text, opts) in enumerate(zip(texts, options, strict=True))]
                 for i, (cid, texts, options) in enumerate(items)]
         todo: dict[AnswerKey, Ask] = {}
         for row in asks:
             for ask in row:
+                if _stands(spec, ask):
+                    continue
                 key = answer_key(spec, ask)
                 if key not in memory and key not in todo:
                     todo[key] = ask
@@ -373,6 +378,14 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
         for i, row in enumerate(asks):
             current: dict[int, tuple[tuple[str, ...], list[float]]] = {}
             for ask in row:
+                options = tuple(items[i][2][ask.agent])
+                if _stands(spec, ask):  # nothing to tell it: its answer of the round before stands
+                    probs = previous[i][ask.agent][1]
+                    outs[i].labels.append(AgentLabel(ask.agent, round_, options, list(probs),
+                                                     _valid(outs[i], ask.agent, round_ - 1)))
+                    outs[i].reused += 1
+                    current[ask.agent] = (options, probs)
+                    continue
                 key = answer_key(spec, ask)
                 got = fresh.pop(key, None)  # popped: only its first asker gets the calls
                 if got is not None:
@@ -383,11 +396,39 @@ def label_in_rounds(spec: TeacherSpec, items: Sequence[tuple[str, list[str], lis
                 else:
                     probs, valid = memory[key], True
                     outs[i].reused += 1
-                label = AgentLabel(ask.agent, round_, ask.options, probs, valid)
+                if ask.options != options:  # conflicts: the errand left to a surer agent gets 0
+                    said = dict(zip(ask.options, probs, strict=True))
+                    probs = [said.get(o, 0.0) for o in options]
+                label = AgentLabel(ask.agent, round_, options, probs, valid)
                 outs[i].labels.append(label)
-                current[ask.agent] = (ask.options, probs)
+                current[ask.agent] = (options, probs)
             previous[i] = current
     return outs
+
+
+def debate_ask(spec: TeacherSpec, context_id: str, agent: int, round_: int, text: str, options: tuple[str, ...],
+               previous: dict[int, tuple[tuple[str, ...], list[float]]]) -> Ask:
+    """Agent ``agent``'s ask in ``round_``, from every agent's (options, probabilities) of the round
+    before. With ``--debate conflicts`` an agent whose favourite errand a surer agent claims is asked
+    over its other options; one with nothing to be told gets no debate lines (its answer stands)."""
+    if round_ == 1:
+        return Ask(context_id, agent, round_, text, options, "")
+    if spec.debate == "conflicts":
+        taken = claimed(previous, agent)
+        left = tuple(o for o in options if o not in taken)
+        if not taken or not left:
+            return Ask(context_id, agent, round_, text, options, "")
+        return Ask(context_id, agent, round_, text, left, debate_lines(previous, agent, spec.debate))
+    return Ask(context_id, agent, round_, text, options, debate_lines(previous, agent, spec.debate))
+
+
+def _stands(spec: TeacherSpec, ask: Ask) -> bool:
+    """``--debate conflicts``: a debate round's ask with nothing to tell the agent is not asked."""
+    return spec.debate == "conflicts" and ask.round > 1 and not ask.debate
+
+
+def _valid(out: ContextLabel, agent: int, round_: int) -> bool:
+    return next(label.valid for label in out.labels if label.agent == agent and label.round == round_)
 
 
 def spec_dict(spec: TeacherSpec) -> dict[str, Any]:
