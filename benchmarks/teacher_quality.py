@@ -60,6 +60,8 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
      {}),
     ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
      {}),
+    ("8-shot BlockedUnlockPickup examples (written from its task), length-normalised",
+     "kshot-blockedunlockpickup", True, 1, {}),
     ("4-shot, noisy channel (the observation scored after each option)", str(PROMPTS / "kshot-channel.txt"), False,
      1, {}),
     ("4 hand-written LockedHallway examples (built in), length-normalised", "kshot-lockedhallway", True, 1, {}),
