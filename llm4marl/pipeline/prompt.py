@@ -252,7 +252,8 @@ def template_for(prompt: str | Path, env_id: str, env_kwargs: dict, env_defaults
 
 def load_template(name_or_path: str | Path) -> Template:
     """A built-in template by name (``kshot``, ``zeroshot``, ``options``, ``cot``, ``kshot-lockedhallway``,
-    ``kshot-lockedhallway-8b``, ``kshot-blockedunlockpickup``) or a file (``auto`` is resolved per env first: :func:`template_for`)."""
+    ``kshot-lockedhallway-8b``, ``kshot-blockedunlockpickup``) or a file (``auto`` is resolved per env first:
+    :func:`template_for`)."""
     if str(name_or_path) == AUTO:
         raise ValueError("--prompt auto names a template per env: resolve it with template_for first")
     if str(name_or_path) in BUILTIN + FAMILY_TEMPLATES:
