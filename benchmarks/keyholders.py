@@ -12,7 +12,7 @@ key), and a greedy student that does not is what fails LockedHallway-4Rooms' gre
 2026-12-25).
 
     python benchmarks/keyholders.py [--env LockedHallway-4Rooms] [--seed 3000] [--episodes 100]
-        [--situations 60] [--prompts kshot benchmarks/prompts/kshot-open-last.txt ...] [--case locked|open]
+        [--situations 60] [--prompts kshot kshot-open-last ...] [--case locked|open]
         [--out keyholders.json]
 
 The situations come from a fresh exploratory dataset (skills policy, ``--seed``), the most visited first,
@@ -40,7 +40,7 @@ from llm4marl.pipeline.quality import oracle_targets
 from llm4marl.pipeline.teacher import Ask, Teacher
 
 PROMPTS = Path(__file__).parent / "prompts"
-DEFAULT_PROMPTS = ("kshot", str(PROMPTS / "kshot-open-last.txt"), str(PROMPTS / "kshot-wait.txt"),
+DEFAULT_PROMPTS = ("kshot", "kshot-open-last", str(PROMPTS / "kshot-wait.txt"),
                    "kshot-lockedhallway")
 HOLDS = re.compile(r"holds an? (\w+) key")
 

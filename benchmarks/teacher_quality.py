@@ -56,7 +56,7 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
      str(PROMPTS / "kshot-wait.txt"), True, 1, {}),
     ("12-shot examples (kshot's four + eight written from the tasks), length-normalised",
      str(PROMPTS / "kshot-12.txt"), True, 1, {}),
-    ("4-shot examples, the open-door example last, length-normalised", str(PROMPTS / "kshot-open-last.txt"), True, 1,
+    ("4-shot examples, the open-door example last, length-normalised", "kshot-open-last", True, 1,
      {}),
     ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
      {}),
