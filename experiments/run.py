@@ -182,7 +182,8 @@ def agreements(exp: dict[str, Any], env: str, data: Path, teacher_id: str | None
                 temperature = AUTO_TEMPERATURE if veto else 1.0
             where = setting(m, "sharpen_where") or "everywhere"
             labels = {k: (o, reshape(o, p, veto.get(k, frozenset()), temperature, where, bool(veto)))
-                      for k, (o, p) in teacher_distributions(ds, teacher_id, m.get("aggregate")).items()}
+                      for k, (o, p) in teacher_distributions(ds, m.get("teacher_id", teacher_id),  # a method's own
+                                                             m.get("aggregate")).items()}
             a = step_agreement(labels, ds, targets)
             out[m["label"]] = {"teacher": kind, "teacher_top1": a.top1, "teacher_p_chooser": a.mean_p,
                                "avoid_failures": bool(veto)}
