@@ -1,7 +1,7 @@
 """Diagnosis, not a teacher: what does one kind of teacher error cost the student?
 
 Copies a labelled dataset and removes one option's probability from its stored distributions (every
-round) wherever the agent's text lacks a phrase, renormalising the rest; prints the agreement with
+teacher's, every round) wherever the agent's text lacks a phrase, renormalising the rest; prints the agreement with
 the local chooser before and after and how much mass was moved. Train on the copy as on any labelled
 dataset (``llm4marl train --labels COPY --no-refresh``) and compare with the labels as they were.
 
@@ -10,11 +10,17 @@ dataset (``llm4marl train --labels COPY --no-refresh``) and compare with the lab
 
 That one is the LLM's error that ends a RedBlueDoors episode: opening the blue door while the agent
 has not seen the red door open (the text names an open red door once the agent has seen it).
+``--option`` may be a shell-style pattern (``fnmatch``): every option it matches is removed, e.g. the
+LLM's one error on LavaDoorKey, a key-holder told to drop its key before it has seen a door:
+
+    python benchmarks/label_surgery.py runs/t1/data/LavaDoorKey runs/lava-no-early-drop \\
+        --option "drop * key" --unless "door"
 """
 
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import shutil
 from pathlib import Path
 
@@ -30,7 +36,8 @@ from llm4marl.pipeline.quality import local_targets, step_agreement
 
 
 def operate(src: Path, dst: Path, option: str, unless: str) -> tuple[int, int]:
-    """The copy at ``dst`` with ``option`` removed where the text lacks ``unless``: (rows changed, rows)."""
+    """The copy at ``dst`` with ``option`` (every option it matches, a pattern) removed where the text
+    lacks ``unless``: (rows changed, rows)."""
     if dst.exists():
         raise UserError(f"{dst} exists; give a new folder (the copy is made from {src}).")
     shutil.copytree(src, dst)
@@ -45,10 +52,12 @@ def operate(src: Path, dst: Path, option: str, unless: str) -> tuple[int, int]:
         for row in rows:
             total += 1
             text = texts.get((row["context_id"], row["agent"]))
-            if text is None or unless in text or option not in row["options"]:
+            hit = [i for i, o in enumerate(row["options"]) if fnmatch.fnmatchcase(o, option)]
+            if text is None or unless in text or not hit:
                 continue
             probs = list(row["probs"])
-            probs[row["options"].index(option)] = 0.0
+            for i in hit:
+                probs[i] = 0.0
             if sum(probs) <= 0:
                 continue  # the option was all the teacher said: left as it is
             row["probs"] = [p / sum(probs) for p in probs]
@@ -61,7 +70,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("src", type=Path)
     parser.add_argument("dst", type=Path)
-    parser.add_argument("--option", required=True, help="the option whose probability is removed")
+    parser.add_argument("--option", required=True, help="the option whose probability is removed (a pattern: fnmatch)")
     parser.add_argument("--unless", required=True, help="... except where the agent's text holds this phrase")
     args = parser.parse_args()
     changed, total = operate(args.src, args.dst, args.option, args.unless)
@@ -69,10 +78,11 @@ def main() -> None:
     for path in (args.src, args.dst):
         ds = Dataset.open(path)
         local = local_targets(ds)
-        for how in ("first", "last"):
-            a = step_agreement(teacher_distributions(ds, None, how), ds, local)
-            print(f"{path!s:<50} {how:<6} against the local chooser, per agent-step: top-1 {a.top1:.3f}, "
-                  f"mean P {a.mean_p:.3f}")
+        for teacher_id in ds.manifest["teachers"]:  # every teacher of the dataset: each was operated on
+            for how in ("first", "last"):
+                a = step_agreement(teacher_distributions(ds, teacher_id, how), ds, local)
+                print(f"{path!s:<50} {teacher_id} {how:<6} against the local chooser, per agent-step: "
+                      f"top-1 {a.top1:.3f}, mean P {a.mean_p:.3f}")
 
 
 if __name__ == "__main__":

@@ -508,6 +508,33 @@ def test_label_drift_counts_the_choices_and_probabilities_two_labellings_differ_
     assert out["labels"] == rows and 0 < out["choices_differ"] <= len(table) and out["max_abs_dp"] > 0
 
 
+def test_label_surgery_removes_every_option_a_pattern_matches_unless_the_text_says_otherwise(labelled: Path,
+                                                                                              tmp_path: Path):
+    import importlib.util
+
+    path = Path(__file__).parents[1] / "benchmarks" / "label_surgery.py"
+    spec = importlib.util.spec_from_file_location("label_surgery", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    texts = dict(((cid, a), t) for cid, a, t in duckdb.sql(
+        f"select context_id, agent, any_value(text) from '{labelled}/observations/*.parquet' group by all").fetchall())
+    before = _labels(labelled)
+    keep = next(texts[(cid, a)] for cid, a, _, options, *_ in before if any(o.startswith("go to ") for o in options))
+    changed, total = bench.operate(labelled, tmp_path / "copy", "go to *", keep)  # one situation's text kept whole
+    after = _labels(tmp_path / "copy")
+    assert total == len(before) == len(after) and 0 < changed < total
+    moved = 0
+    for (cid, agent, _, options, old, _), (*same, new, _) in zip(before, after, strict=True):
+        assert same[:2] == [cid, agent] and same[3] == options
+        hit = [i for i, o in enumerate(options) if o.startswith("go to ")]
+        if not hit or keep in texts[(cid, agent)] or sum(p for i, p in enumerate(old) if i not in hit) <= 0:
+            assert new == old
+            continue
+        moved += 1
+        assert all(new[i] == 0.0 for i in hit) and abs(sum(new) - 1.0) < 1e-6
+    assert moved == changed
+
+
 def test_the_default_prompt_is_the_one_measured_best_on_the_env(tmp_path, llm):
     """--prompt auto labels LockedHallway-4Rooms with its eight hand-written examples (another
     teacher than kshot's, so both live side by side in one store) and says which template it used."""
