@@ -58,6 +58,8 @@ STYLES: tuple[tuple[str, str, bool, int, dict], ...] = (
      str(PROMPTS / "kshot-12.txt"), True, 1, {}),
     ("4-shot examples, the open-door example last, length-normalised", "kshot-open-last", True, 1,
      {}),
+    ("4-shot examples, drop first, a key-holder seeing lava explores, the open-door example last, length-normalised",
+     "kshot-open-last-lava", True, 1, {}),
     ("4-shot text-v2 RedBlueDoors examples, length-normalised", str(PROMPTS / "kshot-v2-redbluedoors.txt"), True, 1,
      {}),
     ("8-shot BlockedUnlockPickup examples (written from its task), length-normalised",

@@ -200,11 +200,11 @@ def label(
     model_name: Annotated[str | None, typer.Option(help="openai: the served model id.")] = None,
     prompt: Annotated[str, typer.Option(help="Template: auto (the one measured best on this env: "
                                         "kshot-lockedhallway on LockedHallway-2Rooms, kshot-lockedhallway-8b on "
-                                        "-4Rooms, kshot-blockedunlockpickup on BlockedUnlockPickup, kshot-open-last "
-                                        "on LavaDoorKey, kshot elsewhere) | kshot | zeroshot | options | cot | "
-                                        "kshot-open-last | kshot-lockedhallway | kshot-lockedhallway-8b | "
-                                        "kshot-blockedunlockpickup (hand-written examples of one env family), "
-                                        "or a file.")] = "auto",
+                                        "-4Rooms, kshot-blockedunlockpickup on BlockedUnlockPickup, "
+                                        "kshot-open-last-lava on LavaDoorKey, kshot elsewhere) | kshot | zeroshot | "
+                                        "options | cot | kshot-open-last | kshot-lockedhallway | "
+                                        "kshot-lockedhallway-8b | kshot-blockedunlockpickup | kshot-open-last-lava "
+                                        "(hand-written examples of one env family), or a file.")] = "auto",
     mode: Annotated[str, typer.Option(help="score (exact option likelihoods) | sample (parse N replies).")] = "score",
     rounds: Annotated[int, typer.Option(help="Debate rounds; 1 = no debate.")] = 2,
     aggregate: Annotated[str, typer.Option(

@@ -49,7 +49,7 @@ def test_auto_picks_the_template_measured_best_on_the_env_as_registered():
     assert auto("LockedHallway-4Rooms") == "kshot-lockedhallway-8b"
     assert auto("LockedHallway-2Rooms") == "kshot-lockedhallway"
     assert auto("BlockedUnlockPickup") == "kshot-blockedunlockpickup"
-    assert auto("LavaDoorKey") == "kshot-open-last"
+    assert auto("LavaDoorKey") == "kshot-open-last-lava"
     assert auto("RedBlueDoors-6x6") == auto("SimpleDoorKey") == auto("LockedHallway-6Rooms") == "kshot"
     # another config of the same world was not measured: the generic examples
     assert auto("LockedHallway-4Rooms", agents=3) == auto("LockedHallway-4Rooms", room_size=7) == "kshot"

@@ -46,18 +46,19 @@ from llm4marl.pipeline.text import object_name
 BUILTIN = ("kshot", "zeroshot", "options", "cot", "kshot-open-last")
 #: Built-in templates whose worked examples are of one env family, written by hand from its task
 #: sentence (prior knowledge, like the task sentence): measured better there only (README, teacher quality).
-FAMILY_TEMPLATES = ("kshot-lockedhallway", "kshot-lockedhallway-8b", "kshot-blockedunlockpickup")
+FAMILY_TEMPLATES = ("kshot-lockedhallway", "kshot-lockedhallway-8b", "kshot-blockedunlockpickup",
+                    "kshot-open-last-lava")
 #: ``--prompt auto`` (the default): the template measured best on an env's fresh situations, as made by
 #: its registered defaults (``benchmarks/teacher_quality.py --contexts 30``, round-1 top-1 against the
 #: chooser on the development collect seed 3000, confirmed on the held-out 4000; docs/results.md, "One
 #: template per env"), ``kshot`` on every other env and config. Measured so far on LockedHallway,
 #: BlockedUnlockPickup and LavaDoorKey (docs/results.md, "A BlockedUnlockPickup template", "LavaDoorKey: the
-#: opener last").
+#: opener last", "LavaDoorKey: a key-holder in sight of lava explores").
 AUTO = "auto"
 MEASURED_BEST = {"LockedHallway-2Rooms-v1": "kshot-lockedhallway",    # 0.72 / 0.72 against kshot's 0.55 / 0.58
                  "LockedHallway-4Rooms-v1": "kshot-lockedhallway-8b",  # 0.70 / 0.72 against kshot's 0.50 / 0.53
                  "BlockedUnlockPickup-v1": "kshot-blockedunlockpickup",  # 0.75 / 0.70 against kshot's 0.68 / 0.62
-                 "LavaDoorKey-v1": "kshot-open-last"}  # 0.93 / 0.90 against kshot's 0.87 / 0.83
+                 "LavaDoorKey-v1": "kshot-open-last-lava"}  # 0.97 / 0.97 against kshot-open-last's 0.93 / 0.90
 PLACEHOLDERS = frozenset({"task", "observation", "agent", "options", "debate", "option"})
 DIRECTIONS = ("direct", "channel")
 #: The terminator closing every option: "pick up" cannot take the mass of "pick up red key".
