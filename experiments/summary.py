@@ -45,10 +45,14 @@ EARLIER_PLAIN = {"table1-defaults": (("table1-student-5x4", "PPO"),)}
 #: rows of another table that stand in for a column of one env, where the table's own row was run on a
 #: setting the defaults have since left (same dataset, seeds, budget and student): its LockedHallway-2Rooms
 #: LLM rows were labelled with kshot, and since 2026-12-24 ``label --prompt auto``, the default, picks the
-#: built-in LockedHallway examples there (experiments/marl-defaults-lh2-lh-examples.toml)
+#: built-in LockedHallway examples there (experiments/marl-defaults-lh2-lh-examples.toml); its LavaDoorKey
+#: LLM row too, and since 2026-12-25 auto picks ``kshot-open-last-lava`` there
+#: (experiments/table1-defaults-lava-auto.toml, the labels as they are)
 SUPERSEDED = {("marl-defaults", "LockedHallway-2Rooms-v1"): {
     "LLM, round 1": ("marl-defaults-lh2-lh-examples", "MAPPO+LLM (1 round, LockedHallway examples)"),
-    "LLM + debate": ("marl-defaults-lh2-lh-examples", "MAPPO+LLM+MAD (2 rounds, LockedHallway examples)")}}
+    "LLM + debate": ("marl-defaults-lh2-lh-examples", "MAPPO+LLM+MAD (2 rounds, LockedHallway examples)")},
+    ("table1-defaults", "LavaDoorKey-v1"): {
+    "LLM, round 1": ("table1-defaults-lava-auto", "PPO+LLM (kshot-open-last-lava)")}}
 #: why a cell is empty
 EMPTY = {("table1-defaults", "local chooser"): "= chooser", ("table1-defaults", "LLM + debate"): "one agent"}
 
