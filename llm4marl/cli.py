@@ -435,7 +435,8 @@ def train(
     num_envs: Annotated[int | None, typer.Option(help="Envs stepped per iteration.")] = None,
     actor: Annotated[str | None, typer.Option(
         help="The actor: auto (default: gru-visits with one agent, gru with more) | gru (local view, MLP, GRU) | "
-             "gru-visits (gru, plus how often the agent stood here before: breaks greedy loops) | view (local "
+             "gru-visits (gru, plus how often the agent stood here before: breaks greedy loops) | gru-visits-log "
+             "(gru-visits, plus that count uncapped on a log scale) | view (local "
              "view, MLP) | map (its remembered map, CNN).")] = None,
     hidden: Annotated[int | None, typer.Option(help="Hidden units of actor and critic (default 128).")] = None,
     epochs: Annotated[int | None, typer.Option(help="PPO epochs per batch (default 5).")] = None,

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from llm4marl.distill import schedules
-from llm4marl.distill.actors import REVISITS, MapInput, RevisitsInput, ViewInput, build_actor, observe
+from llm4marl.distill.actors import (LOG_VISITS, REVISITS, LogRevisitsInput, MapInput, RevisitsInput, ViewInput,
+                                     build_actor, observe)
 from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.evaluate import evaluate_run
 from llm4marl.distill.networks import CELL, Critic, CriticInput, fuse
@@ -100,8 +101,24 @@ def test_the_revisits_input_is_the_gru_input_plus_the_capped_count():
     assert counts[0] == 1 and np.array_equal(x[:, view.dim:].argmax(1), counts) and np.all(x[:, view.dim:].sum(1) == 1)
 
 
+def test_the_log_revisits_input_keeps_growing_where_the_one_hot_stops():
+    env = make("SimpleDoorKey")
+    obs, _ = env.reset(seed=1)
+    capped, uncapped = RevisitsInput(env), LogRevisitsInput(env)
+    seen = []
+    for turn in range(1, 33):  # turning left on the spot: back at the start facing every 4th turn
+        obs, *_ = env.step({"agent_0": 0})
+        x = observe(uncapped, [env], [obs], [None])
+        assert x.shape == (1, capped.dim + 1) and np.array_equal(x[:, :-1], observe(capped, [env], [obs], [None]))
+        seen.append(float(x[0, -1]))
+        assert seen[-1] == pytest.approx(min(np.log2(1 + env.revisits()[0]) / LOG_VISITS, 1.0))
+    laps = seen[3::4]  # at the start facing after 4, 8, ... turns: 1, 2, ... earlier visits
+    assert np.all(np.diff(laps) > 0) and len(laps) == 8  # past the third lap, where the one-hot stays at 3+
+    assert observe(capped, [env], [obs], [None])[0, -REVISITS:].argmax() == REVISITS - 1
+
+
 def test_every_actor_trains_evaluates_and_resumes_exactly(tmp_path: Path):
-    for actor in ("view", "gru", "gru-visits", "map"):
+    for actor in ("view", "gru", "gru-visits", "gru-visits-log", "map"):
         kw = {**TINY, "teacher": "oracle", "actor": actor, "distill_epochs": 2, "anneal_steps": 1000}
         full = train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-full", total_steps=3 * 64, **kw))
         train(TrainConfig(env="SimpleDoorKey", out=tmp_path / f"{actor}-cut", total_steps=2 * 64, **kw))
@@ -262,7 +279,7 @@ def test_no_value_clip_is_used_and_recorded(tmp_path: Path):
 def test_build_actor_shapes():
     env = make("LockedHallway-2Rooms")
     env.reset(seed=0)
-    for kind in ("view", "gru", "gru-visits", "map"):
+    for kind in ("view", "gru", "gru-visits", "gru-visits-log", "map"):
         inp, net = build_actor(kind, env, 32)
         recurrent = kind.startswith("gru")
         out = net.step(torch.zeros(5, inp.dim), net.initial(5))[0] if recurrent else net(torch.zeros(5, inp.dim))

@@ -9,6 +9,8 @@
   earlier in the episode (0, 1, 2, 3 or more, one-hot; the env's ``revisits``). A greedy recurrent
   policy can fall into a cycle (turning on the spot, or round a few cells) until the episode times
   out; the count changes every lap, so the same place and view stop looking the same.
+- ``gru-visits-log``: ``gru-visits``' input plus the same count uncapped on a log scale
+  (log2(1 + count) / 8, at most 1), so it still changes after the third lap, where the one-hot stops.
 - ``map``: the agent's own remembered map in world coordinates -- what
   :class:`~llm4marl.envs.memory.AgentMemory` holds, the map c(s) is rendered from and the skills plan
   over -- as one-hot cell channels, plus a channel each for where the agent is, where it faces, the
@@ -34,7 +36,7 @@ from llm4marl.envs.adapter import GridParallelEnv
 from llm4marl.errors import UserError
 from llm4marl.pipeline.situation import SituationTracker
 
-ACTORS = ("view", "gru", "gru-visits", "map")
+ACTORS = ("view", "gru", "gru-visits", "gru-visits-log", "map")
 _EYE4 = np.eye(4, dtype=np.float32)
 
 
@@ -109,6 +111,28 @@ class RevisitsInput(RecurrentViewInput):
     def encode(self, raws: list[tuple[np.ndarray, ...]]) -> np.ndarray:
         revisits = np.concatenate([r[2] for r in raws])
         return np.concatenate([super().encode(raws), np.eye(REVISITS, dtype=np.float32)[revisits]], axis=1)
+
+
+#: The uncapped count's scale: log2(1 + count) / LOG_VISITS, at most 1 (255 earlier visits or more).
+LOG_VISITS = 8.0
+
+
+class LogRevisitsInput(RevisitsInput):
+    """The ``gru-visits`` input plus log2(1 + earlier visits) / 8 (capped at 1): a greedy policy that
+    cycles through the same cells sees this grow on every lap, where the one-hot stops at 3."""
+
+    def __init__(self, env: GridParallelEnv) -> None:
+        super().__init__(env)
+        self.dim += 1
+
+    def raw(self, env: GridParallelEnv, obs: dict, tracker: SituationTracker | None) -> tuple[np.ndarray, ...]:
+        counts = env.revisits()
+        return (*_views(env, obs), np.minimum(counts, REVISITS - 1), counts)
+
+    def encode(self, raws: list[tuple[np.ndarray, ...]]) -> np.ndarray:
+        counts = np.concatenate([r[3] for r in raws]).astype(np.float32)
+        scaled = np.minimum(np.log2(1.0 + counts) / LOG_VISITS, 1.0)
+        return np.concatenate([super().encode([r[:3] for r in raws]), scaled[:, None]], axis=1)
 
 
 #: Map channels after the cell one-hot: the agent itself, in view now, another agent now, its facing (4).
@@ -281,6 +305,8 @@ def actor_input(kind: str, env: GridParallelEnv) -> ActorInput:
         return RecurrentViewInput(env)
     if kind == "gru-visits":
         return RevisitsInput(env)
+    if kind == "gru-visits-log":
+        return LogRevisitsInput(env)
     if kind == "map":
         return MapInput(env)
     raise UserError(f"unknown --actor {kind!r}; choose {', '.join(ACTORS)}.")

@@ -64,7 +64,8 @@ class TrainConfig:
     max_grad_norm: float = 10.0       # [M]
     huber_delta: float = 10.0         # [M]
     hidden: int = 128                 # [S] (MAPPO: 64)
-    actor: str = "auto"               # gru (local view, MLP, GRU) | gru-visits (+ earlier visits of here) | view
+    actor: str = "auto"               # gru (local view, MLP, GRU) | gru-visits (+ earlier visits of here, 0-3+)
+    #                                   | gru-visits-log (+ that count uncapped, log scale) | view
     #                                   (MLP alone) | map (remembered map, CNN) | auto: gru-visits with one agent,
     #                                   gru with more (actors.default_actor); recorded resolved [S]
     chunk_length: int = 8             # recurrent actor: steps per training chunk ([M] rMAPPO: 10; 8 divides 128)
