@@ -12,8 +12,16 @@ import pytest
 import torch
 
 from llm4marl.distill import schedules
-from llm4marl.distill.actors import (LOG_VISITS, REVISITS, LogRevisitsInput, MapInput, RevisitsInput, ViewInput,
-                                     build_actor, observe)
+from llm4marl.distill.actors import (
+    LOG_VISITS,
+    REVISITS,
+    LogRevisitsInput,
+    MapInput,
+    RevisitsInput,
+    ViewInput,
+    build_actor,
+    observe,
+)
 from llm4marl.distill.config import TrainConfig, check
 from llm4marl.distill.evaluate import evaluate_run
 from llm4marl.distill.networks import CELL, Critic, CriticInput, fuse
@@ -106,7 +114,7 @@ def test_the_log_revisits_input_keeps_growing_where_the_one_hot_stops():
     obs, _ = env.reset(seed=1)
     capped, uncapped = RevisitsInput(env), LogRevisitsInput(env)
     seen = []
-    for turn in range(1, 33):  # turning left on the spot: back at the start facing every 4th turn
+    for _turn in range(1, 33):  # turning left on the spot: back at the start facing every 4th turn
         obs, *_ = env.step({"agent_0": 0})
         x = observe(uncapped, [env], [obs], [None])
         assert x.shape == (1, capped.dim + 1) and np.array_equal(x[:, :-1], observe(capped, [env], [obs], [None]))
